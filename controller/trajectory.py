@@ -1,0 +1,156 @@
+"""Reference trajectories: position and its first three derivatives, pure functions of time.
+
+The backstepping law needs yd''' (through beta2c'), so every trajectory is at least C^3 where the
+controller may sample it. Spec strings (CLI ``--trajectory``):
+
+* ``sine`` or ``sine:amplitude_m=0.1,omega_radps=2,offset_m=0`` (the paper's yd = 0.1 sin 2t)
+* ``p2p:start_m=0,end_m=0.1,t_start_s=0.5,duration_s=2`` a smooth point-to-point move (7th-order
+  polynomial: zero velocity, acceleration and jerk at both ends)
+* ``cycle:amplitude_m=0.08,duration_s=1.5,dwell_s=0.5`` repeated smooth moves between
+  -amplitude and +amplitude with dwells
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+from plant_emulator.errors import ParameterError
+
+Reference = tuple[float, float, float, float]  # (yd, yd', yd'', yd''')
+
+
+class Trajectory(Protocol):
+    def reference(self, t_s: float) -> Reference:
+        """(yd, yd', yd'', yd''') at time t_s."""
+        ...
+
+    @property
+    def max_abs_position_m(self) -> float: ...
+
+
+def _check_finite(obj: object) -> None:
+    for f in fields(obj):  # type: ignore[arg-type]
+        v = getattr(obj, f.name)
+        if not math.isfinite(v):
+            raise ParameterError(f"{type(obj).__name__}.{f.name} must be finite, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Sine:
+    """yd = offset + amplitude sin(omega t)."""
+
+    amplitude_m: float = 0.1
+    omega_radps: float = 2.0
+    offset_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+
+    def reference(self, t_s: float) -> Reference:
+        a, w = self.amplitude_m, self.omega_radps
+        s, c = math.sin(w * t_s), math.cos(w * t_s)
+        return (self.offset_m + a * s, a * w * c, -a * w * w * s, -a * w**3 * c)
+
+    @property
+    def max_abs_position_m(self) -> float:
+        return abs(self.offset_m) + abs(self.amplitude_m)
+
+
+def _septic(tau: float) -> tuple[float, float, float, float]:
+    """s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1] and its derivatives."""
+    if tau <= 0.0:
+        return (0.0, 0.0, 0.0, 0.0)
+    if tau >= 1.0:
+        return (1.0, 0.0, 0.0, 0.0)
+    t2 = tau * tau
+    t3 = t2 * tau
+    t4 = t3 * tau
+    s = t4 * (35.0 - 84.0 * tau + 70.0 * t2 - 20.0 * t3)
+    s1 = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3)
+    s2 = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3)
+    s3 = tau * (840.0 - 5040.0 * tau + 8400.0 * t2 - 4200.0 * t3)
+    return (s, s1, s2, s3)
+
+
+@dataclass(frozen=True)
+class PointToPoint:
+    """Smooth move from start to end in duration_s, starting at t_start_s."""
+
+    start_m: float = 0.0
+    end_m: float = 0.1
+    t_start_s: float = 0.5
+    duration_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        if self.duration_s <= 0.0:
+            raise ParameterError(f"PointToPoint.duration_s must be > 0, got {self.duration_s}")
+
+    def reference(self, t_s: float) -> Reference:
+        d = self.end_m - self.start_m
+        tt = self.duration_s
+        s, s1, s2, s3 = _septic((t_s - self.t_start_s) / tt)
+        return (self.start_m + d * s, d * s1 / tt, d * s2 / tt**2, d * s3 / tt**3)
+
+    @property
+    def max_abs_position_m(self) -> float:
+        return max(abs(self.start_m), abs(self.end_m))
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """Back-and-forth smooth moves between -amplitude and +amplitude, dwelling at each end.
+
+    Starts at 0 with a half move to +amplitude, then full moves of ``duration_s``.
+    """
+
+    amplitude_m: float = 0.08
+    duration_s: float = 1.5
+    dwell_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        if self.duration_s <= 0.0 or self.dwell_s < 0.0:
+            raise ParameterError("Cycle needs duration_s > 0 and dwell_s >= 0")
+
+    def reference(self, t_s: float) -> Reference:
+        a, tt, dw = self.amplitude_m, self.duration_s, self.dwell_s
+        half = 0.5 * tt
+        if t_s < half + dw:  # first half move 0 -> +a
+            return PointToPoint(0.0, a, 0.0, half).reference(t_s)
+        period = 2.0 * (tt + dw)
+        phase = (t_s - half - dw) % period
+        if phase < tt + dw:
+            return PointToPoint(a, -a, 0.0, tt).reference(phase)
+        return PointToPoint(-a, a, 0.0, tt).reference(phase - tt - dw)
+
+    @property
+    def max_abs_position_m(self) -> float:
+        return abs(self.amplitude_m)
+
+
+_KINDS: dict[str, type] = {"sine": Sine, "p2p": PointToPoint, "cycle": Cycle}
+
+
+def parse_trajectory(spec: str) -> Trajectory:
+    """Build a trajectory from ``kind[:key=value,...]`` (see the module docstring)."""
+    kind, _, rest = spec.strip().partition(":")
+    cls = _KINDS.get(kind)
+    if cls is None:
+        raise ParameterError(f"unknown trajectory {kind!r}; choose one of {sorted(_KINDS)}")
+    allowed = {f.name for f in fields(cls)}
+    kwargs: dict[str, float] = {}
+    for item in filter(None, (s.strip() for s in rest.split(","))):
+        key, sep, value = item.partition("=")
+        if not sep or key not in allowed:
+            raise ParameterError(
+                f"bad trajectory option {item!r} for {kind!r}; allowed keys: {sorted(allowed)}"
+            )
+        try:
+            kwargs[key] = float(value)
+        except ValueError:
+            raise ParameterError(f"trajectory option {key} needs a number, got {value!r}") from None
+    traj: Trajectory = cls(**kwargs)
+    return traj

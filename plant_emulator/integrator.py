@@ -1,0 +1,86 @@
+"""Fixed-step RK4 with sub-steps and zero-order-hold input. No I/O, no clock.
+
+The plant is advanced over one controller sample (or any interval) in ``n`` equal sub-steps no
+longer than ``max_step_s``. The power terms returned by the right-hand side are integrated with
+the same RK4 weights, i.e. as extra states of the augmented system, so energy integrals are as
+accurate as the state itself.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from plant_emulator.errors import ParameterError
+from plant_emulator.model import N_POWER, Input, PlantModel, State
+from plant_emulator.params import PlantParams
+
+#: Default integrator step. The stiffest mode is the orifice's laminar band
+#: (about 8e3 1/s at full opening with dp_t = 0.5 bar); RK4 is stable up to ~3.4e-4 s there, and
+#: halving 5e-5 s changes results by far less than 1 % (tests/test_convergence.py).
+DEFAULT_MAX_STEP_S = 5.0e-5
+
+
+@dataclass(frozen=True)
+class IntegratorSettings:
+    """Sub-stepping of the plant integrator."""
+
+    max_step_s: float = DEFAULT_MAX_STEP_S
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_step_s) and self.max_step_s > 0.0):
+            raise ParameterError(f"max_step_s must be finite and > 0, got {self.max_step_s!r}")
+
+    def substeps(self, interval_s: float) -> int:
+        """Number of equal sub-steps that cover ``interval_s`` with steps <= max_step_s."""
+        return max(1, math.ceil(interval_s / self.max_step_s - 1e-9))
+
+
+def rk4_step(
+    model: PlantModel, t: float, x: Sequence[float], u: Input, params: PlantParams, h: float
+) -> tuple[State, State]:
+    """One classical RK4 step; returns (x_next, energy increments over the step)."""
+    rhs = model.rhs
+    k1, w1 = rhs(t, x, u, params)
+    half = 0.5 * h
+    x2 = tuple(xi + half * ki for xi, ki in zip(x, k1, strict=True))
+    k2, w2 = rhs(t + half, x2, u, params)
+    x3 = tuple(xi + half * ki for xi, ki in zip(x, k2, strict=True))
+    k3, w3 = rhs(t + half, x3, u, params)
+    x4 = tuple(xi + h * ki for xi, ki in zip(x, k3, strict=True))
+    k4, w4 = rhs(t + h, x4, u, params)
+    sixth = h / 6.0
+    x_next = tuple(
+        xi + sixth * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
+    )
+    dw = tuple(sixth * (a + 2.0 * b + 2.0 * c + d) for a, b, c, d in zip(w1, w2, w3, w4, strict=True))
+    return model.project(x_next, u, params), dw
+
+
+def advance(
+    model: PlantModel,
+    t: float,
+    x: Sequence[float],
+    u: Input,
+    params: PlantParams,
+    interval_s: float,
+    settings: IntegratorSettings,
+    energy: list[float] | None = None,
+) -> State:
+    """Advance the plant by ``interval_s`` with the input held (ZOH).
+
+    ``energy`` (length :data:`N_POWER`), if given, is incremented in place with the integrals of
+    the power terms over the interval.
+    """
+    if interval_s <= 0.0:
+        return tuple(x)
+    n = settings.substeps(interval_s)
+    h = interval_s / n
+    state: State = tuple(x)
+    for i in range(n):
+        state, dw = rk4_step(model, t + i * h, state, u, params, h)
+        if energy is not None:
+            for j in range(N_POWER):
+                energy[j] += dw[j]
+    return state
