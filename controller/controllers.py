@@ -28,7 +28,7 @@ from controller.model_terms import g1_gains, phi2
 from controller.observer import ExtendedStateObserver, ObserverParams
 from controller.supply_pressure import SupplyPressureParams, variable_supply_pressure
 from controller.trajectory import Trajectory
-from plant_emulator.errors import ParameterError
+from plant_emulator.errors import InvalidInput, ParameterError
 from plant_emulator.params import BAR, PlantParams
 
 CONTROLLER_NAMES = ("pid", "smc", "ofc", "ofdc", "ofdesc")
@@ -118,7 +118,16 @@ class Controller(ABC):
 
     @abstractmethod
     def step(self, t_s: float, position_m: float) -> tuple[float, float]:
-        """One sample: measured position in, (u1_v, u2_v) out."""
+        """One sample: measured position in, (u1_v, u2_v) out.
+
+        Raises :class:`InvalidInput` for a non-finite position or time, without touching the
+        controller's state (the caller decides on the safe state).
+        """
+
+    @staticmethod
+    def _check(t_s: float, position_m: float) -> None:
+        if not (math.isfinite(position_m) and math.isfinite(t_s)):
+            raise InvalidInput(f"non-finite measurement: t_s={t_s!r}, position_m={position_m!r}")
 
     def estimates(self) -> dict[str, float]:
         """Observer estimates for status frames and plots (empty without an observer)."""
@@ -141,6 +150,7 @@ class Pid(Controller):
         self._e_prev = 0.0
 
     def step(self, t_s: float, position_m: float) -> tuple[float, float]:
+        self._check(t_s, position_m)
         g = self.config.pid
         yd = self.trajectory.reference(t_s)[0]
         e = yd - position_m
@@ -181,7 +191,8 @@ class _ObserverBased(Controller):
         super().reset()
         self.supply_pressure_pa = self.model.supply_pressure_command_pa(self.u2_v)
 
-    def _observe(self, position_m: float) -> None:
+    def _observe(self, t_s: float, position_m: float) -> None:
+        self._check(t_s, position_m)
         if self._started:
             self.observer.update(position_m, self.u1_v, self.supply_pressure_pa)
         else:
@@ -210,7 +221,7 @@ class Smc(_ObserverBased):
     name = "smc"
 
     def step(self, t_s: float, position_m: float) -> tuple[float, float]:
-        self._observe(position_m)
+        self._observe(t_s, position_m)
         g = self.config.smc
         yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
         z = self.observer.z
@@ -235,6 +246,33 @@ class Smc(_ObserverBased):
         return self.u1_v, self.u2_v
 
 
+def backstepping_errors(
+    gains: BacksteppingGains,
+    b_m: float,
+    ref: tuple[float, float, float, float],
+    y: float,
+    x2: float,
+    x3: float,
+    d1: float,
+    x2_rate: float,
+    d1_rate: float,
+) -> tuple[float, float, float, float]:
+    """(e2, e3, beta2, beta2c') of paper eqs 36-44 from the estimates; pure.
+
+    beta2 = (b/m - k1 - k2) x2 - d1 + yd'' + (k1 + k2) yd' - (1 + k1 k2) e1. Its calculable
+    derivative (eq 44) goes through yd (d/dt), e1 (with x1' replaced by x2_hat), x2_hat' and
+    d1_hat', the latter two the observer's right-hand sides with their innovation terms.
+    """
+    k1, k2 = gains.k1, gains.k2
+    yd, yd1, yd2, yd3 = ref
+    e1 = y - yd
+    e2 = x2 - yd1 + k1 * e1
+    beta2 = b_m * x2 - d1 + yd2 - k1 * x2 + k1 * yd1 - e1 - k2 * e2
+    kk = 1.0 + k1 * k2
+    beta2c_dot = yd3 + (k1 + k2) * yd2 - kk * (x2 - yd1) + (b_m - k1 - k2) * x2_rate - d1_rate
+    return e2, x3 - beta2, beta2, beta2c_dot
+
+
 class Backstepping(_ObserverBased):
     """Output-feedback backstepping (paper eqs 36-46): OFC, OFDC, OFDESC."""
 
@@ -242,11 +280,9 @@ class Backstepping(_ObserverBased):
     variable_pressure = False
 
     def step(self, t_s: float, position_m: float) -> tuple[float, float]:
-        self._observe(position_m)
+        self._observe(t_s, position_m)
         obs = self.observer
         gains = self.config.backstepping
-        k1, k2, k3 = gains.k1, gains.k2, gains.k3
-        b_m = self._b_m
         yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
         z = obs.z
         x2, x3, x4 = z[1], z[2], z[3]
@@ -256,22 +292,19 @@ class Backstepping(_ObserverBased):
             self.u2_v = self.model.u2_for_pressure_v(psd)
             self.supply_pressure_pa = self.model.supply_pressure_command_pa(self.u2_v)
         ps = self.supply_pressure_pa
-        e1 = position_m - yd
-        self.error_m = e1
-        e2 = x2 - yd1 + k1 * e1
-        beta2 = b_m * x2 - d1 + yd2 - k1 * x2 + k1 * yd1 - e1 - k2 * e2
-        e3 = x3 - beta2
-        # beta2 = (b/m - k1 - k2) x2 - d1 + yd'' + (k1 + k2) yd' - (1 + k1 k2) e1; its calculable
-        # derivative (eq 44) through yd, e1 (with x1' = x2_hat), x2_hat' and d1_hat' (observer RHS).
-        kk = 1.0 + k1 * k2
-        beta2c_dot = (
-            yd3
-            + (k1 + k2) * yd2
-            - kk * (x2 - yd1)
-            + (b_m - k1 - k2) * obs.x2_rate(position_m)
-            - obs.d1_rate(position_m)
+        self.error_m = position_m - yd
+        e2, e3, _, beta2c_dot = backstepping_errors(
+            gains,
+            self._b_m,
+            (yd, yd1, yd2, yd3),
+            position_m,
+            x2,
+            x3,
+            d1,
+            obs.x2_rate(position_m),
+            obs.d1_rate(position_m),
         )
-        numerator = -phi2(self.model, z[0], x2, x3, ps) - x4 + beta2c_dot - e2 - k3 * e3
+        numerator = -phi2(self.model, z[0], x2, x3, ps) - x4 + beta2c_dot - e2 - gains.k3 * e3
         self.u1_v = self._u1_from_numerator(numerator, ps)
         return self.u1_v, self.u2_v
 
@@ -312,7 +345,9 @@ def make_controller(
     """Build a controller by its (case-insensitive) name."""
     cls = _CLASSES.get(name.lower())
     if cls is None:
-        raise ParameterError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}")
+        raise ParameterError(
+            f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}"
+        )
     return cls(config, trajectory, period_s)
 
 

@@ -30,7 +30,10 @@ def g1_gains(p: PlantParams, y_m: float, x3_mps2: float, ps_pa: float) -> tuple[
 def g2_g3(p: PlantParams, y_m: float) -> tuple[float, float]:
     """(g2, g3) of eq 11."""
     ga, gb = g_functions(y_m, p)
-    return p.bulk_modulus_pa / p.mass_kg * gb, p.bulk_modulus_pa * p.leakage_m5_per_ns / p.mass_kg * ga
+    return (
+        p.bulk_modulus_pa / p.mass_kg * gb,
+        p.bulk_modulus_pa * p.leakage_m5_per_ns / p.mass_kg * ga,
+    )
 
 
 def phi2(p: PlantParams, y_m: float, x2_mps: float, x3_mps2: float, ps_pa: float) -> float:

@@ -51,7 +51,9 @@ class ObserverParams:
     def __post_init__(self) -> None:
         values = (self.epsilon, self.ndo_lambda_s, *self.alpha)
         if not all(math.isfinite(v) and v > 0.0 for v in values):
-            raise ParameterError(f"observer epsilon, lambda and alpha must be finite and > 0: {self}")
+            raise ParameterError(
+                f"observer epsilon, lambda and alpha must be finite and > 0: {self}"
+            )
         if self.discretisation not in DISCRETISATIONS:
             raise ParameterError(
                 f"unknown discretisation {self.discretisation!r}; choose one of {DISCRETISATIONS}"

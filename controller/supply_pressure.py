@@ -22,6 +22,10 @@ class SupplyPressureParams:
     fixed_pressure_pa: float = 50.0 * BAR
     nominal_u1_v: float = 5.0
     margin_pa: float = 10.0 * BAR
+    # Feed the NDO's d1 estimate into the law (the paper). From position alone d1_hat is not the
+    # load but the unobservable share of x3 + d1, and on the physical plant it absorbs the model's
+    # eq 8 error (it swings +-12 m/s^2 against a true +-2): False drops it from the law.
+    use_load_estimate: bool = True
 
     def __post_init__(self) -> None:
         for name in ("fixed_pressure_pa", "nominal_u1_v", "margin_pa"):
@@ -38,6 +42,8 @@ def variable_supply_pressure(
     """Desired supply pressure psd (Pa), eqs 16 (forward, yd' >= 0) and 17 (backward)."""
     a1, a2, m, b = p.area_piston_m2, p.area_rod_side_m2, p.mass_kg, p.damping_nspm
     pr = p.tank_pressure_pa
+    if not s.use_load_estimate:
+        d1_mps2 = 0.0
     q = yd1_mps * yd1_mps / (p.valve_gain**2 * s.nominal_u1_v**2)
     if yd1_mps >= 0.0:
         p2d = a2 * a2 * q + pr

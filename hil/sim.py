@@ -44,7 +44,9 @@ class Scenario:
 
     def __post_init__(self) -> None:
         if self.plant_model not in MODELS:
-            raise ParameterError(f"unknown plant model {self.plant_model!r}; choose {sorted(MODELS)}")
+            raise ParameterError(
+                f"unknown plant model {self.plant_model!r}; choose {sorted(MODELS)}"
+            )
         for name in ("duration_s", "rate_hz", "initial_supply_pressure_pa"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
@@ -140,7 +142,9 @@ def simulate(
     period = scenario.period_s
     n = scenario.samples
     ctrl = make_controller(controller_name, config, scenario.trajectory, period)
-    x = model.initial_state(params, scenario.initial_supply_pressure_pa, scenario.initial_position_m)
+    x = model.initial_state(
+        params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+    )
     energy = [0.0] * N_POWER
     cols = {name: np.empty(n) for name in SERIES}
     a1, a2, m = params.area_piston_m2, params.area_rod_side_m2, params.mass_kg
@@ -177,7 +181,9 @@ def simulate(
         row["ps_pa"][k] = ps
         row["x3_mps2"][k] = x3_true
         row["x3_rate_mps3"][k] = x3_rate
-        row["lumped_x4_mps3"][k] = _lumped_disturbance(config, y_true, x[1], x3_true, x3_rate, u1, ps)
+        row["lumped_x4_mps3"][k] = _lumped_disturbance(
+            config, y_true, x[1], x3_true, x3_rate, u1, ps
+        )
         row["d1_mps2"][k] = dist.d1(t)
         row["d2_mps3"][k] = dist.d2(t)
         row["supply_flow_m3ps"][k] = powers[qs_index]

@@ -1,6 +1,6 @@
 """Physics of the single-rod electrohydraulic cylinder: pure models and an integrator (no I/O)."""
 
-from plant_emulator.errors import HilError, ParameterError
+from plant_emulator.errors import HilError, InvalidInput, ParameterError
 from plant_emulator.integrator import DEFAULT_MAX_STEP_S, IntegratorSettings, advance, rk4_step
 from plant_emulator.model import MODELS, PHYSICAL, POWER_TERMS, REDUCED, PlantModel, derivatives
 from plant_emulator.params import BAR, LPM, NO_DISTURBANCE, DisturbanceParams, PlantParams
@@ -17,6 +17,7 @@ __all__ = [
     "DisturbanceParams",
     "HilError",
     "IntegratorSettings",
+    "InvalidInput",
     "ParameterError",
     "PlantModel",
     "PlantParams",

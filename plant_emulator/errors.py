@@ -11,3 +11,7 @@ class HilError(Exception):
 
 class ParameterError(HilError, ValueError):
     """A parameter, option or configuration value is invalid (negative mass, NaN, ...)."""
+
+
+class InvalidInput(HilError, ValueError):
+    """A measurement or command is unusable (NaN, inf, out of range): refused, never acted on."""

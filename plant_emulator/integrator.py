@@ -17,8 +17,8 @@ from plant_emulator.model import N_POWER, Input, PlantModel, State
 from plant_emulator.params import PlantParams
 
 #: Default integrator step. The stiffest mode is the orifice's laminar band
-#: (about 8e3 1/s at full opening with dp_t = 0.5 bar); RK4 is stable up to ~3.4e-4 s there, and
-#: halving 5e-5 s changes results by far less than 1 % (tests/test_convergence.py).
+#: (up to ~4.8e4 1/s at full opening, dp_t = 0.25 bar, smallest chamber); RK4 is stable up to
+#: ~5.8e-5 s there, and halving 5e-5 s changes results by far less than 1 % (tests/test_convergence.py).
 DEFAULT_MAX_STEP_S = 5.0e-5
 
 
@@ -52,9 +52,12 @@ def rk4_step(
     k4, w4 = rhs(t + h, x4, u, params)
     sixth = h / 6.0
     x_next = tuple(
-        xi + sixth * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
+        xi + sixth * (a + 2.0 * b + 2.0 * c + d)
+        for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
     )
-    dw = tuple(sixth * (a + 2.0 * b + 2.0 * c + d) for a, b, c, d in zip(w1, w2, w3, w4, strict=True))
+    dw = tuple(
+        sixth * (a + 2.0 * b + 2.0 * c + d) for a, b, c, d in zip(w1, w2, w3, w4, strict=True)
+    )
     return model.project(x_next, u, params), dw
 
 

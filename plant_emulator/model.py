@@ -81,9 +81,13 @@ def _prv_rate(ps: float, u: Input, p: PlantParams) -> float:
 
 def _end_stop_force(y: float, v: float, p: PlantParams) -> float:
     if y > p.stroke_max_m:
-        return min(0.0, -p.end_stop_stiffness_npm * (y - p.stroke_max_m) - p.end_stop_damping_nspm * v)
+        return min(
+            0.0, -p.end_stop_stiffness_npm * (y - p.stroke_max_m) - p.end_stop_damping_nspm * v
+        )
     if y < p.stroke_min_m:
-        return max(0.0, p.end_stop_stiffness_npm * (p.stroke_min_m - y) - p.end_stop_damping_nspm * v)
+        return max(
+            0.0, p.end_stop_stiffness_npm * (p.stroke_min_m - y) - p.end_stop_damping_nspm * v
+        )
     return 0.0
 
 

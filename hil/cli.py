@@ -1,0 +1,236 @@
+"""``hil``: the command-line entry point.
+
+Sub-commands:
+  sim      offline closed loop (no CAN): the paper's comparison, table, plots, summary.json
+  sweep    tracking error versus controller rate, and the observer's spectral radii
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from controller.observer import ObserverParams, spectral_radii
+from hil import plots
+from hil.report import (
+    build_summary,
+    controller_metrics,
+    format_table,
+    write_summary,
+    write_timeseries,
+)
+from hil.scenario_args import (
+    Job,
+    add_scenario_options,
+    log,
+    parse_controllers,
+    prepare_out,
+    run_many,
+    scenario_from_args,
+)
+from plant_emulator.errors import HilError
+
+DEFAULT_SWEEP_RATES = "500,750,1000,1500,2000,3000,5000,10000"
+
+
+def _workers(args: argparse.Namespace) -> int:
+    return max(1, args.jobs if args.jobs else (os.cpu_count() or 1))
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    scenario, config = scenario_from_args(args)
+    names = parse_controllers(args.controllers)
+    out = prepare_out(args.out)
+    log(
+        f"hil sim: {', '.join(n.upper() for n in names)} on the {scenario.plant_model} plant, "
+        f"{scenario.rate_hz:g} Hz, {scenario.duration_s:g} s, observer {config.observer.discretisation}, "
+        f"-> {out}"
+    )
+    t0 = time.perf_counter()
+    jobs: list[Job] = [(n, scenario, config, {}) for n in names]
+    results = run_many(jobs, _workers(args), label=lambda j: j[0].upper())
+    summary = build_summary(
+        results,
+        {"observer_discretisation": config.observer.discretisation, "wire_quantisation": False},
+    )
+    write_summary(out / "summary.json", summary)
+    written = write_timeseries(out, results)
+    if not args.no_plots:
+        written += plots.write_all(results, summary, out)
+    print(format_table(summary))
+    log(
+        f"wrote {out / 'summary.json'} and {len(written)} files in {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    scenario, config = scenario_from_args(args)
+    names = parse_controllers(args.controllers)
+    try:
+        rates = [float(r) for r in args.rates.split(",") if r.strip()]
+    except ValueError:
+        raise HilError(f"--rates needs comma-separated numbers, got {args.rates!r}") from None
+    methods = [m.strip() for m in args.discretisations.split(",") if m.strip()]
+    for m in methods:
+        ObserverParams(discretisation=m)  # validates
+    out = prepare_out(args.out)
+    jobs: list[Job] = []
+    for method in methods:
+        cfg = dataclasses.replace(
+            config, observer=dataclasses.replace(config.observer, discretisation=method)
+        )
+        for rate in rates:
+            sc = dataclasses.replace(scenario, rate_hz=rate)
+            for n in names:
+                if method != methods[0] and n == "pid":
+                    continue  # PID has no observer: the discretisation does not apply
+                jobs.append((n, sc, cfg, {}))
+    log(
+        f"hil sweep: {len(jobs)} runs ({len(rates)} rates x {len(names)} controllers x "
+        f"{len(methods)} discretisations) on the {scenario.plant_model} plant -> {out}"
+    )
+    results = run_many(
+        jobs,
+        _workers(args),
+        label=lambda j: f"{j[0].upper()} {j[1].rate_hz:g} Hz {j[2].observer.discretisation}",
+    )
+    table: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for job, r in zip(jobs, results, strict=True):
+        m = controller_metrics(r)
+        entry = table.setdefault(r.controller, {}).setdefault(job[2].observer.discretisation, {})
+        entry[f"{job[1].rate_hz:g}"] = {
+            "max_abs_error_mm": m["max_abs_error_mm"],
+            "rms_error_mm": m["rms_error_mm"],
+            "supply_kj": m["energy_kj"]["supply"],
+        }
+    radii: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    positions = (-0.1, 0.0, 0.1)
+    for method in methods:
+        for label, use_ndo in (("eso", False), ("eso_ndo", True)):
+            op = dataclasses.replace(config.observer, discretisation=method, use_ndo=use_ndo)
+            radii.setdefault(label, {})[method] = {
+                f"{rate:g}": spectral_radii(config.model, op, rate, positions) for rate in rates
+            }
+    sweep = {
+        "settings": {
+            "plant": scenario.plant_model,
+            "duration_s": scenario.duration_s,
+            "metric_window_s": list(scenario.metric_window_s),
+            "rates_hz": rates,
+            "discretisations": methods,
+            "trajectory": repr(scenario.trajectory),
+        },
+        "tracking": table,
+        "observer_spectral_radius": radii,
+    }
+    (out / "sweep.json").write_text(json.dumps(sweep, indent=2) + "\n")
+    text = format_sweep(sweep)
+    (out / "sweep.txt").write_text(text + "\n")
+    if not args.no_plots:
+        plots.plot_sweep(sweep, out / "sweep.png")
+    print(text)
+    log(f"wrote {out / 'sweep.json'}, sweep.txt" + ("" if args.no_plots else ", sweep.png"))
+    return 0
+
+
+def format_sweep(sweep: dict[str, Any]) -> str:
+    rates = [f"{r:g}" for r in sweep["settings"]["rates_hz"]]
+    lines = []
+    lo, hi = sweep["settings"]["metric_window_s"]
+    lines.append(
+        f"max |e| over [{lo:g}, {hi:g}] s in mm (RMS in parentheses) versus controller rate"
+    )
+    head = f"{'controller':<18}" + "".join(f"{r + ' Hz':>18}" for r in rates)
+    lines.append(head)
+    for name, by_method in sweep["tracking"].items():
+        for method, by_rate in by_method.items():
+            cells = []
+            for r in rates:
+                c = by_rate.get(r)
+                cells.append(f"{c['max_abs_error_mm']:.4f} ({c['rms_error_mm']:.4f})" if c else "-")
+            lines.append(f"{name + ' ' + method:<18}" + "".join(f"{c:>18}" for c in cells))
+    lines.append("")
+    lines.append(
+        "observer spectral radius (largest non-structural eigenvalue modulus; < 1 is stable)"
+    )
+    lines.append(f"{'observer':<18}" + "".join(f"{r + ' Hz':>10}" for r in rates))
+    for label, by_method in sweep["observer_spectral_radius"].items():
+        for method, by_rate in by_method.items():
+            lines.append(
+                f"{label + ' ' + method:<18}"
+                + "".join(f"{by_rate[r]['others']:>10.4f}" for r in rates)
+            )
+    lines.append(
+        "(ESO+NDO also has the structural zero mode of (x3, d1) at modulus 1.0: continuous "
+        "time has it too.)"
+    )
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hil",
+        description="HIL bridge over CAN for energy-saving control of a single-rod electrohydraulic "
+        "cylinder (ESO + NDO output-feedback backstepping with variable supply pressure).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser(
+        "sim",
+        help="offline closed loop (no CAN): comparison table, plots, summary.json",
+        description="Run the paper's Section 6 scenario offline for a set of "
+        "controllers; print the comparison with the paper's figures and write "
+        "summary.json, time series (CSV) and plots to --out.",
+    )
+    add_scenario_options(p)
+    p.add_argument("--out", default="out/sim", help="output directory (default out/sim)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--jobs", type=int, default=0, help="parallel workers (default: one per CPU)")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser(
+        "sweep",
+        help="tracking error versus controller rate (table, plot, JSON)",
+        description="Run every controller at each rate and tabulate max |e|; also "
+        "the observer's discrete-time spectral radius per discretisation.",
+    )
+    add_scenario_options(p)
+    p.add_argument(
+        "--rates",
+        default=DEFAULT_SWEEP_RATES,
+        help=f"comma-separated rates in Hz (default {DEFAULT_SWEEP_RATES})",
+    )
+    p.add_argument(
+        "--discretisations",
+        default="exact",
+        help="comma-separated observer discretisations to compare: exact,euler (default: exact)",
+    )
+    p.add_argument("--out", default="out/sweep", help="output directory (default out/sweep)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figure")
+    p.add_argument("--jobs", type=int, default=0, help="parallel workers (default: one per CPU)")
+    p.set_defaults(func=cmd_sweep)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except HilError as exc:
+        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
