@@ -1,8 +1,11 @@
 """``hil``: the command-line entry point.
 
 Sub-commands:
-  sim      offline closed loop (no CAN): the paper's comparison, table, plots, summary.json
-  sweep    tracking error versus controller rate, and the observer's spectral radii
+  run         the closed loop over CAN: emulator + controller processes on one bus (main job)
+  sim         offline closed loop (no CAN): the paper's comparison, table, plots, summary.json
+  sweep       tracking error versus controller rate, and the observer's spectral radii
+  plant       the plant emulator process alone (the rig's stand-in, time master)
+  controller  the controller process alone (point it at an emulator or a real rig)
 """
 
 from __future__ import annotations
@@ -53,11 +56,21 @@ def cmd_sim(args: argparse.Namespace) -> int:
         f"-> {out}"
     )
     t0 = time.perf_counter()
-    jobs: list[Job] = [(n, scenario, config, {}) for n in names]
+    kwargs: dict[str, Any] = {}
+    if args.wire_quantisation:
+        from hil.wire import WireModel
+
+        wire = WireModel(args.wire_quantisation)
+        wire.codec  # noqa: B018 - load the profile now: a bad profile fails before any run
+        kwargs = {"measure": wire.measure, "actuate": wire.actuate}
+    jobs: list[Job] = [(n, scenario, config, kwargs) for n in names]
     results = run_many(jobs, _workers(args), label=lambda j: j[0].upper())
     summary = build_summary(
         results,
-        {"observer_discretisation": config.observer.discretisation, "wire_quantisation": False},
+        {
+            "observer_discretisation": config.observer.discretisation,
+            "wire_quantisation": args.wire_quantisation or False,
+        },
     )
     write_summary(out / "summary.json", summary)
     written = write_timeseries(out, results)
@@ -109,6 +122,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             "max_abs_error_mm": m["max_abs_error_mm"],
             "rms_error_mm": m["rms_error_mm"],
             "supply_kj": m["energy_kj"]["supply"],
+            "observer_diverged": m["observer_diverged_at_s"] is not None,
         }
     radii: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
     positions = (-0.1, 0.0, 0.1)
@@ -154,7 +168,12 @@ def format_sweep(sweep: dict[str, Any]) -> str:
             cells = []
             for r in rates:
                 c = by_rate.get(r)
-                cells.append(f"{c['max_abs_error_mm']:.4f} ({c['rms_error_mm']:.4f})" if c else "-")
+                if not c:
+                    cells.append("-")
+                elif c.get("observer_diverged"):
+                    cells.append(f"diverged {c['max_abs_error_mm']:.3g}")
+                else:
+                    cells.append(f"{c['max_abs_error_mm']:.4f} ({c['rms_error_mm']:.4f})")
             lines.append(f"{name + ' ' + method:<18}" + "".join(f"{c:>18}" for c in cells))
     lines.append("")
     lines.append(
@@ -191,6 +210,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_scenario_options(p)
     p.add_argument("--out", default="out/sim", help="output directory (default out/sim)")
+    p.add_argument(
+        "--wire-quantisation",
+        nargs="?",
+        const="default",
+        default=None,
+        metavar="PROFILE",
+        help="pass position and commands through the DBC's resolution (encode + decode) of a "
+        "device profile (default profile: default), for a like-for-like comparison with hil run",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--jobs", type=int, default=0, help="parallel workers (default: one per CPU)")
     p.set_defaults(func=cmd_sim)
@@ -216,6 +244,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figure")
     p.add_argument("--jobs", type=int, default=0, help="parallel workers (default: one per CPU)")
     p.set_defaults(func=cmd_sweep)
+
+    from hil import run as run_mod
+
+    p = sub.add_parser(
+        "run",
+        help="closed loop over CAN: emulator and controller processes on one bus",
+        description="Start the controller, then the plant emulator, on one bus (default: "
+        "socketcan vcan0 where it exists, else udp_multicast on a port of this run's own), run "
+        "the scenario for each controller, stop both, and report like hil sim plus bus and "
+        "timing figures. Writes summary.json, the bus log (candump .log), time series and plots.",
+    )
+    add_scenario_options(p)
+    run_mod.add_run_options(p)
+    p.set_defaults(func=run_mod.cmd_run)
+
+    p = sub.add_parser(
+        "plant",
+        help="the plant emulator process (time master on the bus)",
+        description="Emulate the rig: publish the position frame every sample period, apply the "
+        "latest valid command (zero-order hold), publish telemetry, keep the energy integrals.",
+    )
+    add_scenario_options(p, many_controllers=False)
+    run_mod.add_plant_options(p)
+    p.set_defaults(func=run_mod.cmd_plant)
+
+    p = sub.add_parser(
+        "controller",
+        help="the controller process (answers each position frame with a command)",
+        description="Wake on each position frame, run the algorithm, send the command answering "
+        "that sample, publish status. Knows nothing about the other side: bus, DBC and profile "
+        "come from the options.",
+    )
+    run_mod.add_controller_options(p)
+    p.set_defaults(func=run_mod.cmd_controller)
     return parser
 
 

@@ -78,6 +78,7 @@ def controller_metrics(result: SimResult) -> dict[str, Any]:
     sized = sized_pump(result)
     pump_flow = result.scenario.plant.pump_flow_m3ps
     return {
+        "observer_diverged_at_s": result.diverged_at_s,
         "max_abs_error_mm": float(np.max(np.abs(err))) * 1e3,
         "rms_error_mm": float(np.sqrt(np.mean(err * err))) * 1e3,
         "max_abs_error_full_run_mm": float(np.max(np.abs(s["error_m"]))) * 1e3,

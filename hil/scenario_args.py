@@ -80,6 +80,11 @@ def add_scenario_options(p: argparse.ArgumentParser, *, many_controllers: bool =
         "'euler' (forward Euler, unstable below ~2.1 kHz)",
     )
     p.add_argument(
+        "--no-load-estimate",
+        action="store_true",
+        help="OFDESC: leave the NDO's d1 estimate out of the supply pressure law (see README)",
+    )
+    p.add_argument(
         "--max-step-s",
         type=float,
         default=DEFAULT_MAX_STEP_S,

@@ -73,13 +73,10 @@ class Scenario:
         return (start, self.duration_s)
 
 
-#: Columns recorded at every sample.
-SERIES = (
+#: Columns the plant side records at every sample (true states, SI units).
+PLANT_SERIES = (
     "t_s",
-    "yd_m",
     "y_m",
-    "y_meas_m",
-    "error_m",
     "u1_v",
     "u2_v",
     "v_mps",
@@ -92,12 +89,78 @@ SERIES = (
     "d1_mps2",
     "d2_mps3",
     "supply_flow_m3ps",
+)
+#: Columns the controller side records (its measurement, reference and estimates).
+CONTROLLER_SERIES = (
+    "yd_m",
+    "y_meas_m",
     "x1_hat_m",
     "x2_hat_mps",
     "x3_hat_mps2",
     "x4_hat_mps3",
     "d1_hat_mps2",
 )
+SERIES = (
+    *PLANT_SERIES[:1],
+    "yd_m",
+    "y_m",
+    "y_meas_m",
+    "error_m",
+    *PLANT_SERIES[2:],
+    *CONTROLLER_SERIES[2:],
+)
+ESTIMATE_KEYS = {
+    "x1_hat_m": "x1_m",
+    "x2_hat_mps": "x2_mps",
+    "x3_hat_mps2": "x3_mps2",
+    "x4_hat_mps3": "x4_mps3",
+    "d1_hat_mps2": "d1_mps2",
+}
+
+
+class PlantRecorder:
+    """Per-sample record of the plant's true state, shared by ``hil sim`` and the emulator."""
+
+    def __init__(self, n: int, model: PlantModel, params: PlantParams, config: ControllerConfig):
+        self.cols = {name: np.full(n, np.nan) for name in PLANT_SERIES}
+        self.model = model
+        self.params = params
+        self.config = config
+        self.qs_index = POWER_INDEX["supply_flow"]
+
+    def record(self, k: int, t: float, x: tuple[float, ...], u: tuple[float, float]) -> None:
+        model, params = self.model, self.params
+        a1, a2, m = params.area_piston_m2, params.area_rod_side_m2, params.mass_kg
+        dx, powers = model.rhs(t, x, u, params)
+        p1, p2, ps = model.pressures(x, u, params)
+        x3_true = (p1 * a1 - p2 * a2) / m
+        x3_rate = dx[2] if model.name == "reduced" else (a1 * dx[2] - a2 * dx[3]) / m
+        c = self.cols
+        c["t_s"][k] = t
+        c["y_m"][k] = x[0]
+        c["u1_v"][k] = u[0]
+        c["u2_v"][k] = u[1]
+        c["v_mps"][k] = x[1]
+        c["p1_pa"][k] = p1
+        c["p2_pa"][k] = p2
+        c["ps_pa"][k] = ps
+        c["x3_mps2"][k] = x3_true
+        c["x3_rate_mps3"][k] = x3_rate
+        c["lumped_x4_mps3"][k] = _lumped_disturbance(
+            self.config, x[0], x[1], x3_true, x3_rate, u[0], ps
+        )
+        c["d1_mps2"][k] = params.disturbance.d1(t)
+        c["d2_mps3"][k] = params.disturbance.d2(t)
+        c["supply_flow_m3ps"][k] = powers[self.qs_index]
+
+
+def merge_series(
+    plant: dict[str, NDArray[np.float64]], ctrl: dict[str, NDArray[np.float64]]
+) -> dict[str, NDArray[np.float64]]:
+    """The full SERIES table from the plant's and the controller's records of the same samples."""
+    out = {**plant, **ctrl}
+    out["error_m"] = plant["y_m"] - ctrl["yd_m"]
+    return {name: out[name] for name in SERIES}
 
 
 @dataclass
@@ -110,6 +173,7 @@ class SimResult:
     energy_j: dict[str, float]
     kinetic_change_j: float
     steps_total: int
+    diverged_at_s: float | None = None  # first sample with non-finite observer estimates
 
     def window_mask(self) -> NDArray[np.bool_]:
         lo, hi = self.scenario.metric_window_s
@@ -146,52 +210,28 @@ def simulate(
         params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
     )
     energy = [0.0] * N_POWER
-    cols = {name: np.empty(n) for name in SERIES}
-    a1, a2, m = params.area_piston_m2, params.area_rod_side_m2, params.mass_kg
-    dist = params.disturbance
+    recorder = PlantRecorder(n, model, params, config)
+    ccols = {name: np.full(n, np.nan) for name in CONTROLLER_SERIES}
     traj = scenario.trajectory
     settings = scenario.integrator
-    qs_index = POWER_INDEX["supply_flow"]
     progress_every = max(1, n // 20)
-    kinetic0 = 0.5 * m * x[1] * x[1]
+    kinetic0 = 0.5 * params.mass_kg * x[1] * x[1]
+    diverged_at: float | None = None
     for k in range(n):
         t = k * period
-        y_true = x[0]
-        y_meas = measure(y_true) if measure is not None else y_true
+        y_meas = measure(x[0]) if measure is not None else x[0]
         u1, u2 = ctrl.step(t, y_meas)
         if actuate is not None:
             u1, u2 = actuate(u1, u2)
         u = (u1, u2)
-        dx, powers = model.rhs(t, x, u, params)
-        p1, p2, ps = model.pressures(x, u, params)
-        x3_true = (p1 * a1 - p2 * a2) / m
-        x3_rate = dx[2] if model.name == "reduced" else (a1 * dx[2] - a2 * dx[3]) / m
+        recorder.record(k, t, x, u)
+        ccols["yd_m"][k] = traj.reference(t)[0]
+        ccols["y_meas_m"][k] = y_meas
         est = ctrl.estimates()
-        row = cols
-        row["t_s"][k] = t
-        row["yd_m"][k] = traj.reference(t)[0]
-        row["y_m"][k] = y_true
-        row["y_meas_m"][k] = y_meas
-        row["error_m"][k] = y_true - row["yd_m"][k]
-        row["u1_v"][k] = u1
-        row["u2_v"][k] = u2
-        row["v_mps"][k] = x[1]
-        row["p1_pa"][k] = p1
-        row["p2_pa"][k] = p2
-        row["ps_pa"][k] = ps
-        row["x3_mps2"][k] = x3_true
-        row["x3_rate_mps3"][k] = x3_rate
-        row["lumped_x4_mps3"][k] = _lumped_disturbance(
-            config, y_true, x[1], x3_true, x3_rate, u1, ps
-        )
-        row["d1_mps2"][k] = dist.d1(t)
-        row["d2_mps3"][k] = dist.d2(t)
-        row["supply_flow_m3ps"][k] = powers[qs_index]
-        row["x1_hat_m"][k] = est.get("x1_m", math.nan)
-        row["x2_hat_mps"][k] = est.get("x2_mps", math.nan)
-        row["x3_hat_mps2"][k] = est.get("x3_mps2", math.nan)
-        row["x4_hat_mps3"][k] = est.get("x4_mps3", math.nan)
-        row["d1_hat_mps2"][k] = est.get("d1_mps2", math.nan)
+        for col, key in ESTIMATE_KEYS.items():
+            ccols[col][k] = est.get(key, math.nan)
+        if diverged_at is None and est and not all(math.isfinite(v) for v in est.values()):
+            diverged_at = t
         x = advance(model, t, x, u, params, period, settings, energy)
         if progress is not None and (k + 1) % progress_every == 0:
             progress((k + 1) / n)
@@ -199,8 +239,9 @@ def simulate(
     return SimResult(
         controller=controller_name.upper(),
         scenario=scenario,
-        series=cols,
+        series=merge_series(recorder.cols, ccols),
         energy_j={name: energy[i] for i, name in enumerate(names)},
-        kinetic_change_j=0.5 * m * x[1] * x[1] - kinetic0,
+        kinetic_change_j=0.5 * params.mass_kg * x[1] * x[1] - kinetic0,
         steps_total=n * settings.substeps(period),
+        diverged_at_s=diverged_at,
     )

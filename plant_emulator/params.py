@@ -158,7 +158,9 @@ class PlantParams:
         return self.prv_gain_pa_per_v * u2
 
     def u2_for_pressure_v(self, ps_pa: float) -> float:
-        """Inverse PRV characteristic, saturated to the PRV's range."""
+        """Inverse PRV characteristic, saturated to the PRV's range (NaN -> minimum pressure)."""
+        if ps_pa != ps_pa:  # NaN: never command a pressure nobody computed
+            return self.u2_min_v
         return min(max(ps_pa / self.prv_gain_pa_per_v, self.u2_min_v), self.u2_max_v)
 
     def balanced_pressures_pa(self, ps_pa: float) -> tuple[float, float]:

@@ -1,0 +1,244 @@
+"""Opening a CAN bus the python-can way: the transport is configuration, never code.
+
+Resolution order for the interface and channel, as python-can's own tools do:
+command-line options, then ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``/``CAN_CONFIG``,
+then python-can config files (``~/.canrc``, ``~/can.conf``, ``/etc/can.conf`` or ``--can-config``).
+If none names an interface, the default is ``socketcan`` on ``vcan0`` where the kernel has
+SocketCAN and the interface exists, otherwise ``udp_multicast`` (which works across processes on
+one host); the choice and its reason are reported.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+from can.util import load_config, load_environment_config, load_file_config
+
+from hil.codec import Frame
+from hil.errors import BusError, ParameterError
+
+UDP_GROUP = "239.74.163.2"  # python-can's default IPv4 group for udp_multicast
+VCAN = "vcan0"
+
+
+def socketcan_available(channel: str = VCAN) -> bool:
+    """True where the kernel has AF_CAN and the network interface exists."""
+    if not hasattr(socket, "AF_CAN"):
+        return False
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.close()
+    except OSError:
+        return False
+    return Path(f"/sys/class/net/{channel}").exists()
+
+
+def free_udp_port() -> int:
+    """A port for a run's own udp_multicast traffic, so two runs never hear each other."""
+    rng = random.SystemRandom()
+    for _ in range(50):
+        port = rng.randrange(20000, 60000)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("", port))
+            except OSError:
+                continue
+            return port
+    raise BusError("no free UDP port found for udp_multicast")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """A resolved bus: what ``can.Bus(**kwargs)`` gets, and why it was chosen."""
+
+    interface: str
+    channel: str | None
+    bitrate: int = 1_000_000
+    kwargs: Mapping[str, Any] = field(default_factory=dict)
+    reason: str = ""
+
+    def describe(self) -> str:
+        extra = "".join(f" {k}={v}" for k, v in sorted(self.kwargs.items()))
+        return f"{self.interface} channel={self.channel}{extra} ({self.reason})"
+
+    def as_args(self) -> list[str]:
+        """Command-line options that reproduce this configuration in a child process."""
+        args = ["--interface", self.interface, "--bitrate", str(self.bitrate)]
+        if self.channel is not None:
+            args += ["--channel", str(self.channel)]
+        for k, v in sorted(self.kwargs.items()):
+            args += ["--bus-kwarg", f"{k}={v}"]
+        return args
+
+
+def parse_bus_kwargs(items: list[str] | None) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs for the bus constructor; numbers and booleans are converted."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ParameterError(f"--bus-kwarg needs KEY=VALUE, got {item!r}")
+        out[key.strip().replace("-", "_")] = _cast(value.strip())
+    return out
+
+
+def _cast(value: str) -> Any:
+    if value.lower() in ("true", "false"):
+        return value.lower() == "true"
+    for conv in (int, float):
+        try:
+            return conv(value)
+        except ValueError:
+            pass
+    return value
+
+
+def resolve_bus_config(
+    interface: str | None = None,
+    channel: str | None = None,
+    bitrate: int | None = None,
+    config_file: str | None = None,
+    kwargs: Mapping[str, Any] | None = None,
+    udp_port: int | None = None,
+) -> BusConfig:
+    """Decide the bus following python-can's conventions (see the module docstring)."""
+    given: dict[str, Any] = dict(kwargs or {})
+    if interface:
+        given["interface"] = interface
+    if channel:
+        given["channel"] = channel
+    if bitrate:
+        given["bitrate"] = bitrate
+    env = load_environment_config()
+    files = load_file_config(config_file) if config_file else load_file_config()
+    if config_file and not Path(config_file).exists():
+        raise ParameterError(f"python-can config file {config_file} does not exist")
+    source = (
+        "command line"
+        if interface
+        else "environment"
+        if env.get("interface")
+        else f"config file {config_file or '~/.canrc'}"
+        if files.get("interface")
+        else ""
+    )
+    if source:
+        try:
+            cfg = dict(load_config(path=config_file, config=given))
+        except (can.CanInterfaceNotImplementedError, ValueError, TypeError) as exc:
+            raise BusError(f"bad bus configuration: {exc}") from exc
+        iface = str(cfg.pop("interface"))
+        chan = cfg.pop("channel", None)
+        rate = int(cfg.pop("bitrate", bitrate or 1_000_000))
+        if iface == "udp_multicast":
+            chan = chan or UDP_GROUP
+            if "port" not in cfg and udp_port is not None:
+                cfg["port"] = udp_port
+        return BusConfig(iface, None if chan is None else str(chan), rate, cfg, f"from {source}")
+    rate = int(bitrate or 1_000_000)
+    if socketcan_available(channel or VCAN):
+        return BusConfig(
+            "socketcan",
+            channel or VCAN,
+            rate,
+            dict(kwargs or {}),
+            "default: the kernel has SocketCAN and the interface exists",
+        )
+    extra = dict(kwargs or {})
+    if udp_port is not None:
+        extra.setdefault("port", udp_port)
+    why = (
+        "default: no SocketCAN here"
+        if not hasattr(socket, "AF_CAN") or not _af_can_works()
+        else f"default: SocketCAN works but {channel or VCAN} does not exist"
+    )
+    return BusConfig(
+        "udp_multicast", channel or UDP_GROUP, rate, extra, why + ", using udp_multicast"
+    )
+
+
+def _af_can_works() -> bool:
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False
+    s.close()
+    return True
+
+
+def open_bus(cfg: BusConfig, can_filters: list[dict[str, Any]] | None = None) -> can.BusABC:
+    """``can.Bus`` for the configuration; :class:`BusError` with a hint when it fails."""
+    kwargs = dict(cfg.kwargs)
+    if cfg.interface not in ("udp_multicast", "virtual"):
+        kwargs.setdefault("bitrate", cfg.bitrate)
+    try:
+        return can.Bus(
+            interface=cfg.interface, channel=cfg.channel, can_filters=can_filters, **kwargs
+        )
+    except ImportError as exc:
+        raise BusError(f"cannot open {cfg.describe()}: a package is missing ({exc})") from exc
+    except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as exc:
+        hint = ""
+        if cfg.interface == "socketcan":
+            hint = (
+                f"; create it with: modprobe vcan; ip link add dev {cfg.channel} type vcan; "
+                f"ip link set up {cfg.channel}"
+            )
+        raise BusError(f"cannot open {cfg.describe()}: {exc}{hint}") from exc
+
+
+def to_message(frame: Frame, timestamp: float = 0.0) -> can.Message:
+    return can.Message(
+        arbitration_id=frame.arbitration_id,
+        data=frame.data,
+        is_extended_id=frame.is_extended_id,
+        timestamp=timestamp,
+    )
+
+
+def id_filters(ids: set[int]) -> list[dict[str, Any]]:
+    """Exact-match receive filters (kernel filters on SocketCAN)."""
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
+
+
+def add_bus_options(p: Any) -> None:
+    """The python-can style bus options of every command that talks to a bus."""
+    g = p.add_argument_group("CAN bus (python-can conventions)")
+    g.add_argument(
+        "-i",
+        "--interface",
+        default=os.environ.get("HIL_INTERFACE"),
+        help="python-can interface: socketcan, udp_multicast, virtual, pcan, kvaser, ... "
+        "(default: CAN_INTERFACE or config file, else socketcan on vcan0 where it "
+        "exists, else udp_multicast)",
+    )
+    g.add_argument(
+        "-c",
+        "--channel",
+        default=None,
+        help="channel: vcan0/can0 for socketcan, a multicast group for udp_multicast",
+    )
+    g.add_argument(
+        "-b",
+        "--bitrate",
+        type=int,
+        default=None,
+        help="bit rate in bit/s (default 1000000); also the bus load reference",
+    )
+    g.add_argument(
+        "--can-config", default=None, help="python-can config file (INI with a [default] section)"
+    )
+    g.add_argument(
+        "--bus-kwarg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra bus constructor argument, e.g. port=43200 for udp_multicast (repeatable)",
+    )

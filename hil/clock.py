@@ -1,0 +1,111 @@
+"""Clocks and absolute-deadline scheduling, with a fake clock for tests.
+
+Deadlines are absolute: deadline_k = start + k * period, computed from k (never accumulated with
+``+=`` on floats, never ``sleep(period)``), so they cannot drift. The real clock waits in two
+phases: ``time.sleep`` until ``spin_s`` before the deadline, then a busy spin on the monotonic
+clock. An overrun (a deadline already more than one period in the past when the loop asks for it)
+is counted; the catch-up policy decides what happens next:
+
+* ``skip`` (default): missed deadlines are dropped and the loop continues at the next deadline
+  still ahead, keeping the original phase (what a sensor does: samples are on a fixed grid).
+* ``burst``: every missed deadline is served immediately, one after another.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+from plant_emulator.errors import ParameterError
+
+NS = 1_000_000_000
+
+
+class Clock(Protocol):
+    def now_ns(self) -> int:
+        """Monotonic time in nanoseconds (system-wide on Linux: comparable across processes)."""
+        ...
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        """Return at or after ``deadline_ns``, as close to it as the clock can."""
+        ...
+
+
+@dataclass
+class MonotonicClock:
+    """The host's CLOCK_MONOTONIC with a hybrid sleep-then-spin wait."""
+
+    spin_s: float = 300e-6
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        spin_ns = int(self.spin_s * NS)
+        remaining = deadline_ns - time.monotonic_ns()
+        if remaining > spin_ns:
+            time.sleep((remaining - spin_ns) / NS)
+        while time.monotonic_ns() < deadline_ns:
+            pass
+
+
+@dataclass
+class FakeClock:
+    """A clock that only moves when told to: sleeping jumps to the deadline (plus ``lag_ns``)."""
+
+    t_ns: int = 0
+    lag_ns: int = 0
+
+    def now_ns(self) -> int:
+        return self.t_ns
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        if deadline_ns > self.t_ns:
+            self.t_ns = deadline_ns + self.lag_ns
+
+    def advance_ns(self, dt_ns: int) -> None:
+        self.t_ns += dt_ns
+
+
+@dataclass
+class Schedule:
+    """Absolute deadlines on a fixed grid, with overrun counting."""
+
+    clock: Clock
+    period_ns: int
+    start_ns: int
+    policy: str = "skip"
+    index: int = 0  # the sample whose deadline is next
+    overruns: int = 0  # times the loop found itself more than a period late
+    skipped: int = 0  # deadlines dropped by the skip policy
+
+    def __post_init__(self) -> None:
+        if self.period_ns <= 0:
+            raise ParameterError(f"period must be > 0 ns, got {self.period_ns}")
+        if self.policy not in ("skip", "burst"):
+            raise ParameterError(f"catch-up policy must be 'skip' or 'burst', got {self.policy!r}")
+
+    def deadline_ns(self, k: int) -> int:
+        return self.start_ns + k * self.period_ns
+
+    def wait_next(self) -> tuple[int, int]:
+        """Wait for the next deadline; returns (sample index, lateness in ns)."""
+        now = self.clock.now_ns()
+        deadline = self.deadline_ns(self.index)
+        if now - deadline > self.period_ns:
+            self.overruns += 1
+            if self.policy == "skip":
+                behind = (now - deadline) // self.period_ns
+                self.skipped += behind
+                self.index += behind
+                deadline = self.deadline_ns(self.index)
+                if deadline < now:  # the next grid point is still behind: take the one after
+                    self.index += 1
+                    self.skipped += 1
+                    deadline = self.deadline_ns(self.index)
+        self.clock.sleep_until_ns(deadline)
+        late = self.clock.now_ns() - deadline
+        k = self.index
+        self.index += 1
+        return k, late

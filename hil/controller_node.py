@@ -1,0 +1,233 @@
+"""The controller node: wakes on each position frame, answers it with a command frame.
+
+:class:`ControllerNode` is the participant (no I/O): position frames in, command and status
+frames out. It knows nothing about what is on the other side of the bus: the emulator or a rig
+look the same, described by the DBC and profile. :func:`run_controller` is its runner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controller.controllers import Controller
+from hil.codec import AliveSupervisor, Codec, Frame, sample_delta
+from hil.e2e import E2EStatus
+from hil.errors import DecodeError, EncodeError
+from hil.frames import GroupAssembler, Mode, ValveCommand, encode_command, position_from_fields
+from hil.plant_node import Counters
+from hil.sim import ESTIMATE_KEYS
+from plant_emulator.errors import InvalidInput
+
+CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
+
+
+class ControllerNode:
+    """One controller on the bus: sample k in, the command answering k out."""
+
+    def __init__(
+        self,
+        controller: Controller,
+        codec: Codec,
+        period_s: float,
+        samples: int | None = None,
+        status_every: int = 10,
+    ) -> None:
+        self.controller = controller
+        self.codec = codec
+        self.period_s = period_s
+        self.samples = samples
+        self.status_every = max(0, status_every)
+        self.counters = Counters()
+        self.supervisor = AliveSupervisor()
+        self._assembler = GroupAssembler(codec, "position")
+        self._position_names = {m.name for m in codec.messages("position")}
+        self.last_sample: int | None = None
+        self.k = -1  # unwrapped index of the last answered sample
+        self._last_frames: list[Frame] = []
+        self.state = "INIT"
+        cap = samples if samples is not None else 1 << 16
+        self._cap = cap
+        self.rec_k = np.full(cap, -1, dtype=np.int64)
+        self.rec = {
+            name: np.full(cap, np.nan)
+            for name in (
+                "y_meas_m",
+                "yd_m",
+                "u1_v",
+                "u2_v",
+                "x1_hat_m",
+                "x2_hat_mps",
+                "x3_hat_mps2",
+                "x4_hat_mps3",
+                "d1_hat_mps2",
+            )
+        }
+        self.rx_ns = np.zeros(cap, dtype=np.int64)
+        self.tx_ns = np.zeros(cap, dtype=np.int64)
+        self.compute_ns = np.zeros(cap, dtype=np.int64)
+        self.answered = 0
+
+    @property
+    def done(self) -> bool:
+        return self.samples is not None and self.k >= self.samples - 1
+
+    def on_frame(self, frame: Frame, t_rx_ns: int) -> tuple[list[Frame], list[Frame]]:
+        """A received frame -> (command frames to send now, status frames to send after)."""
+        try:
+            part = self.codec.decode(*frame)
+        except DecodeError as exc:
+            self.counters.add(f"rejected_{exc.reason}")
+            return [], []
+        if part.message not in self._position_names:
+            return [], []  # telemetry of the rig: not an input of the controller
+        status = self.supervisor.check(part.message, part.alive)
+        self.counters.add(f"e2e_{status.name.lower()}")
+        if status == E2EStatus.REPEATED:
+            return [], []
+        fields = self._assembler.add(part)
+        if fields is None or part.sample is None:
+            return [], []
+        try:
+            pos = position_from_fields(part.sample, fields)
+        except DecodeError as exc:
+            self.counters.add(f"rejected_{exc.reason}")
+            return [], []
+        if pos.sensor_status != 0:
+            self.counters.add("rejected_sensor_fault")
+            return [], []
+        if self.last_sample is not None:
+            d = sample_delta(pos.sample, self.last_sample)
+            if d == 0:  # the emulator repeated a sample we answered: answer it again
+                self.counters.add("repeated_samples")
+                return list(self._last_frames), []
+            if d < 0:
+                self.counters.add("stale_samples")
+                return [], []
+            if d > 1:
+                self.counters.add("skipped_samples", d - 1)
+            k = self.k + d
+        else:
+            k = pos.sample
+        return self._answer(k, pos.sample, pos.position_m, t_rx_ns)
+
+    def _answer(
+        self, k: int, sample: int, y: float, t_rx_ns: int
+    ) -> tuple[list[Frame], list[Frame]]:
+        start = time.perf_counter_ns()
+        t = k * self.period_s
+        try:
+            u1, u2 = self.controller.step(t, y)
+            frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.ACTIVE))
+            self.state = "ACTIVE"
+        except (InvalidInput, EncodeError) as exc:
+            self.counters.add(f"unusable_{type(exc).__name__}")
+            u1, u2 = 0.0, self.controller.model.u2_min_v
+            frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.HOLD))
+            self.state = "HOLD"
+        compute = time.perf_counter_ns() - start
+        self.last_sample, self.k = sample, k
+        self._last_frames = frames
+        self.answered += 1
+        i = k % self._cap
+        self.rec_k[i] = k
+        self.rx_ns[i] = t_rx_ns
+        self.compute_ns[i] = compute
+        r = self.rec
+        r["y_meas_m"][i] = y
+        r["yd_m"][i] = self.controller.trajectory.reference(t)[0]
+        r["u1_v"][i] = u1
+        r["u2_v"][i] = u2
+        est = self.controller.estimates()
+        for col, key in ESTIMATE_KEYS.items():
+            r[col][i] = est.get(key, math.nan)
+        return frames, self._status(k, sample)
+
+    def mark_sent(self, k: int, t_ns: int) -> None:
+        self.tx_ns[k % self._cap] = t_ns
+
+    def _status(self, k: int, sample: int) -> list[Frame]:
+        if self.status_every == 0 or k % self.status_every:
+            return []
+        est = self.controller.estimates()
+        values = {
+            "controller_state": CONTROLLER_STATE[self.state],
+            "tracking_error_m": self.controller.error_m,
+            "velocity_estimate_mps": est.get("x2_mps", 0.0),
+            "x3_estimate_mps2": est.get("x3_mps2", 0.0),
+            "x4_estimate_mps3": est.get("x4_mps3", 0.0),
+            "d1_estimate_mps2": est.get("d1_mps2", 0.0),
+        }
+        frames = []
+        for m in self.codec.messages("status"):
+            part = {key: v for key, v in values.items() if key in m.fields}
+            try:
+                frames += self.codec.encode("status", part, sample)
+            except EncodeError:
+                self.counters.add("status_out_of_range")
+        return frames
+
+    def result(self) -> dict[str, Any]:
+        return {
+            "answered": self.answered,
+            "last_k": self.k,
+            "counters": dict(self.counters.counts),
+            "state": self.state,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        valid = self.rec_k >= 0
+        order = np.argsort(self.rec_k[valid])
+        out = {"k": self.rec_k[valid][order]}
+        for name, col in self.rec.items():
+            out[name] = col[valid][order]
+        out["rx_ns"] = self.rx_ns[valid][order]
+        out["tx_ns"] = self.tx_ns[valid][order]
+        out["controller_compute_ns"] = self.compute_ns[valid][order]
+        return out
+
+
+Sender = Callable[[Frame], None]
+Receiver = Callable[[float], "Frame | None"]
+
+
+@dataclass
+class ControllerRunSettings:
+    idle_timeout_s: float = 10.0  # stop when no position frame came for this long (after start)
+    startup_timeout_s: float = 30.0  # ... or before the first one
+
+
+def run_controller(
+    node: ControllerNode,
+    send: Sender,
+    recv: Receiver,
+    settings: ControllerRunSettings,
+    stop: Callable[[], bool] = lambda: False,
+    now_ns: Callable[[], int] = time.monotonic_ns,
+) -> str:
+    """Serve position frames until done, idle, or told to stop. Returns why it stopped."""
+    last_rx = now_ns()
+    while not stop():
+        f = recv(0.05)
+        t = now_ns()
+        if f is None:
+            limit = settings.idle_timeout_s if node.answered else settings.startup_timeout_s
+            if (t - last_rx) / 1e9 > limit:
+                return "idle"
+            continue
+        commands, status = node.on_frame(f, t)
+        if commands:
+            last_rx = t
+            for c in commands:
+                send(c)
+            node.mark_sent(node.k, now_ns())
+            for s in status:
+                send(s)
+            if node.done:
+                return "done"
+    return "stopped"

@@ -1,0 +1,125 @@
+"""The runner's side of a bus: send and receive :class:`Frame` objects, count what goes wrong,
+and keep a record of every frame for a standard log file (candump ``.log``, BLF, ASC)."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.bus import to_message
+from hil.canbits import frame_bits
+from hil.codec import Frame
+from hil.errors import BusError
+from hil.plant_node import Counters
+
+#: Consecutive send failures after which the bus counts as down.
+MAX_CONSECUTIVE_SEND_ERRORS = 50
+
+
+class BusPort:
+    """A python-can bus seen as frames, with counters, bit accounting and an optional record."""
+
+    def __init__(self, bus: can.BusABC, record: bool = False, channel_name: str = "can0") -> None:
+        self.bus = bus
+        self.counters = Counters()
+        self.channel_name = channel_name
+        self._record: list[tuple[float, Frame, bool]] | None = [] if record else None
+        self._epoch_offset = time.time() - time.monotonic()
+        self._send_errors_in_row = 0
+        self.bits_tx = 0
+        self.bits_rx = 0
+        self.frames_tx = 0
+        self.frames_rx = 0
+        self.frames_by_id: dict[int, int] = {}
+        # udp_multicast loops a sender's datagrams back to it; a real bus does not. Frames equal
+        # to one we sent recently are that echo: dropped and counted, not seen twice.
+        self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=64)
+
+    def send(self, frame: Frame) -> None:
+        msg = to_message(frame)
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.counters.add("send_errors")
+            self._send_errors_in_row += 1
+            if self._send_errors_in_row >= MAX_CONSECUTIVE_SEND_ERRORS:
+                raise BusError(
+                    f"bus down: {self._send_errors_in_row} sends failed in a row ({exc})"
+                ) from exc
+            return
+        self._send_errors_in_row = 0
+        self._recent_tx.append((frame.arbitration_id, frame.data))
+        self.frames_tx += 1
+        self.bits_tx += frame_bits(frame.arbitration_id, frame.data, frame.is_extended_id)
+        self.frames_by_id[frame.arbitration_id] = self.frames_by_id.get(frame.arbitration_id, 0) + 1
+        if self._record is not None:
+            self._record.append((time.monotonic() + self._epoch_offset, frame, False))
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        try:
+            msg = self.bus.recv(timeout=max(timeout_s, 0.0))
+        except (can.CanError, OSError, ValueError) as exc:
+            # ValueError: a malformed datagram (udp_multicast unpacking); never fatal
+            self.counters.add(f"recv_errors_{type(exc).__name__}")
+            return None
+        if msg is None:
+            return None
+        if msg.is_error_frame:
+            self.counters.add("error_frames")
+            return None
+        if msg.is_remote_frame:
+            self.counters.add("remote_frames")
+            return None
+        if msg.is_fd and len(msg.data) > 8:
+            self.counters.add("rejected_fd_frames")
+            return None
+        frame = Frame(msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id))
+        key = (frame.arbitration_id, frame.data)
+        if key in self._recent_tx:
+            self._recent_tx.remove(key)
+            self.counters.add("own_echo")
+            return None
+        self.frames_rx += 1
+        if len(frame.data) <= 8:
+            self.bits_rx += frame_bits(frame.arbitration_id, frame.data, frame.is_extended_id)
+        self.frames_by_id[frame.arbitration_id] = self.frames_by_id.get(frame.arbitration_id, 0) + 1
+        if self._record is not None:
+            self._record.append((time.monotonic() + self._epoch_offset, frame, True))
+        return frame
+
+    def write_log(self, path: Path) -> int:
+        """Write the record with python-can's writer for the file's extension; returns frames."""
+        if self._record is None:
+            return 0
+        with can.Logger(str(path)) as writer:  # .log -> candump format, .blf, .asc, .csv ...
+            for ts, frame, is_rx in self._record:
+                writer.on_message_received(
+                    can.Message(
+                        timestamp=ts,
+                        arbitration_id=frame.arbitration_id,
+                        data=frame.data,
+                        is_extended_id=frame.is_extended_id,
+                        is_rx=is_rx,
+                        channel=self.channel_name,
+                    )
+                )
+        return len(self._record)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "frames_tx": self.frames_tx,
+            "frames_rx": self.frames_rx,
+            "bits_tx": self.bits_tx,
+            "bits_rx": self.bits_rx,
+            "frames_by_id": {f"0x{k:X}": v for k, v in sorted(self.frames_by_id.items())},
+            "counters": dict(self.counters.counts),
+        }
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):  # shutting down must never raise
+            self.bus.shutdown()

@@ -1,0 +1,349 @@
+"""The plant emulator: the rig's stand-in on the bus, and the time master.
+
+:class:`PlantEmulator` is the participant: it turns the plant state into sensor and telemetry
+frames, takes command frames, and advances the physics one sample at a time with the command
+schedule it received (zero-order hold, switching at the moment a command arrived). It does no I/O.
+:func:`run_plant` is the runner: it reads the bus, steps the emulator and writes the bus, either
+on the wall clock (``realtime``) or waiting for each answer (``lockstep``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controller.controllers import ControllerConfig
+from hil.clock import NS, Clock, MonotonicClock
+from hil.codec import Codec, Frame, sample_delta
+from hil.errors import DecodeError, EncodeError, PeerTimeout
+from hil.frames import (
+    GroupAssembler,
+    Mode,
+    PositionSample,
+    ValveState,
+    command_from_fields,
+    encode_position,
+)
+from hil.sim import PlantRecorder, Scenario
+from plant_emulator.integrator import advance
+from plant_emulator.model import N_POWER, POWER_INDEX
+
+MODES = ("realtime", "lockstep")
+
+
+@dataclass
+class Counters:
+    """Counted events, by name; every rejection has a reason and a count, never a crash."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, name: str, n: int = 1) -> None:
+        self.counts[name] = self.counts.get(name, 0) + n
+
+    def get(self, name: str) -> int:
+        return self.counts.get(name, 0)
+
+
+class PlantEmulator:
+    """Physics + sensor + valves of the rig, stepped one sample at a time."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: Codec,
+        telemetry_every: int = 10,
+        config: ControllerConfig | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.codec = codec
+        self.model = scenario.model
+        self.params = scenario.plant
+        self.period_s = scenario.period_s
+        self.n = scenario.samples
+        self.telemetry_every = max(0, telemetry_every)
+        self.x = self.model.initial_state(
+            self.params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+        )
+        self.kinetic0 = 0.5 * self.params.mass_kg * self.x[1] ** 2
+        self.energy = [0.0] * N_POWER
+        self.k = 0
+        hold_u2 = self.params.u2_for_pressure_v(scenario.initial_supply_pressure_pa)
+        self.applied: tuple[float, float] = (0.0, hold_u2)  # what the valves do now (u1, u2)
+        self.applied_sample: int | None = None
+        self.valve_state = ValveState.DISABLED
+        self.counters = Counters()
+        self._assembler = GroupAssembler(codec, "command")
+        self._switches: list[tuple[float, tuple[float, float], int]] = []  # (t_rel, u, sample)
+        self.recorder = PlantRecorder(self.n, self.model, self.params, config or ControllerConfig())
+        self.answered = np.zeros(self.n, dtype=bool)  # a command answering k arrived in time
+        self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
+        self.sensor_tx_ns = np.zeros(self.n, dtype=np.int64)
+        self.compute_ns = np.zeros(self.n, dtype=np.int64)
+        self.switch_s = np.full(self.n, np.nan)
+
+    # ----------------------------------------------------------------- frames out
+    @property
+    def finished(self) -> bool:
+        return self.k >= self.n
+
+    def sensor_frames(self) -> list[Frame]:
+        """The position frame(s) of sample k: the true position, through the DBC's resolution."""
+        sample = PositionSample(self.k % 65536, self.x[0], 0)
+        try:
+            return encode_position(self.codec, sample)
+        except EncodeError:
+            # Beyond the sensor's range (e.g. pushed into an end stop by a fault): report a fault.
+            self.counters.add("sensor_out_of_range")
+            lo, hi = self.scenario.plant.stroke_min_m, self.scenario.plant.stroke_max_m
+            clamped = min(max(self.x[0], lo), hi)
+            return encode_position(self.codec, PositionSample(self.k % 65536, clamped, 1))
+
+    def telemetry_frames(self) -> list[Frame]:
+        """Decimated telemetry (pressures, motion, energy, status) of the current state."""
+        if self.telemetry_every == 0 or self.k % self.telemetry_every:
+            return []
+        u = self.applied
+        p1, p2, ps = self.model.pressures(self.x, u, self.params)
+        _, w = self.model.rhs(self.k * self.period_s, self.x, u, self.params)
+        values = {
+            "p1_pa": p1,
+            "p2_pa": p2,
+            "ps_pa": ps,
+            "valve_state": int(self.valve_state),
+            "velocity_mps": self.x[1],
+            "supply_flow_m3ps": w[POWER_INDEX["supply_flow"]],
+            "power_drawn_w": w[POWER_INDEX["drawn"]],
+            "energy_drawn_j": self.energy[POWER_INDEX["drawn"]],
+            "energy_throttle_j": self.energy[POWER_INDEX["throttle_in"]]
+            + self.energy[POWER_INDEX["throttle_out"]],
+            "rejected_frames": min(self.rejected(), 65535),
+            "missed_samples": min(self.counters.get("missed_samples"), 65535),
+            "watchdog_trips": min(self.counters.get("watchdog_trips"), 65535),
+        }
+        frames = []
+        for m in self.codec.messages("telemetry"):
+            part = {k: v for k, v in values.items() if k in m.fields}
+            try:
+                frames += self.codec.encode("telemetry", part)
+            except EncodeError:
+                self.counters.add("telemetry_out_of_range")  # monitoring only: skip the frame
+        return frames
+
+    def rejected(self) -> int:
+        return sum(v for k, v in self.counters.counts.items() if k.startswith("rejected_"))
+
+    # ----------------------------------------------------------------- frames in
+    def on_frame(self, frame: Frame, t_rel_s: float) -> None:
+        """A received frame, ``t_rel_s`` after the current sample's deadline."""
+        try:
+            part = self.codec.decode(*frame)
+        except DecodeError as exc:
+            self.counters.add(f"rejected_{exc.reason}")
+            return
+        if part.group != "command":
+            return  # controller status and the like: not for the valves
+        fields = self._assembler.add(part)
+        if fields is None or part.sample is None:
+            return
+        try:
+            cmd = command_from_fields(part.sample, fields)
+        except DecodeError as exc:
+            self.counters.add(f"rejected_{exc.reason}")
+            return
+        current = self.k % 65536
+        age = sample_delta(current, cmd.sample)  # 0: answers this sample, > 0: late
+        if age < 0:
+            self.counters.add("rejected_future_sample")
+            return
+        if self.applied_sample is not None and sample_delta(cmd.sample, self.applied_sample) <= 0:
+            self.counters.add("duplicate_or_stale_commands")
+            return
+        if age > 0:
+            self.counters.add("late_commands")
+        u1 = cmd.u1_v if cmd.mode == Mode.ACTIVE else 0.0  # not ACTIVE: spool to centre
+        self.valve_state = ValveState(int(cmd.mode))
+        self.applied_sample = cmd.sample
+        self._switches.append((max(t_rel_s, 0.0), (u1, cmd.u2_v), cmd.sample))
+        if age == 0 and self.k < self.n:
+            self.answered[self.k] = True
+            self.switch_s[self.k] = max(t_rel_s, 0.0)
+
+    def has_answer(self) -> bool:
+        return self.k < self.n and bool(self.answered[self.k])
+
+    # ----------------------------------------------------------------- physics
+    def advance(self, lockstep: bool = False) -> None:
+        """Integrate [t_k, t_k+1) with the commands received since t_k, then k += 1.
+
+        In lockstep the command answering k applies from t_k (as in ``hil sim``); in realtime each
+        command applies from the moment it arrived.
+        """
+        start = time.perf_counter_ns()
+        k, period = self.k, self.period_s
+        t0 = k * period
+        switches = sorted(self._switches)
+        self._switches = []
+        if lockstep:
+            switches = [(0.0, u, s) for (_, u, s) in switches]
+        if not self.answered[k]:
+            self.counters.add("missed_samples")
+        u = self.applied
+        # the record shows the command in force at the end of the interval (u_k when answered)
+        self.recorder.record(k, t0, self.x, switches[-1][1] if switches else u)
+        x = self.x
+        t_done = 0.0
+        for t_rel, u_new, _ in switches:
+            t_rel = min(t_rel, period)
+            if t_rel > t_done:
+                x = advance(
+                    self.model,
+                    t0 + t_done,
+                    x,
+                    u,
+                    self.params,
+                    t_rel - t_done,
+                    self.scenario.integrator,
+                    self.energy,
+                )
+                t_done = t_rel
+            u = u_new
+        x = advance(
+            self.model,
+            t0 + t_done,
+            x,
+            u,
+            self.params,
+            period - t_done,
+            self.scenario.integrator,
+            self.energy,
+        )
+        self.x = x
+        self.applied = u
+        self.compute_ns[k] = time.perf_counter_ns() - start
+        self.k += 1
+
+    # ----------------------------------------------------------------- results
+    def result(self) -> dict[str, Any]:
+        n = self.k
+        e = self.energy
+        return {
+            "samples": n,
+            "energy_j": {name: e[i] for name, i in POWER_INDEX.items()},
+            "kinetic_change_j": 0.5 * self.params.mass_kg * self.x[1] ** 2 - self.kinetic0,
+            "counters": dict(self.counters.counts),
+            "missed_samples": int(np.count_nonzero(~self.answered[:n])),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n = self.k
+        out = {k: v[:n] for k, v in self.recorder.cols.items()}
+        out["sensor_tx_ns"] = self.sensor_tx_ns[:n]
+        out["cmd_rx_ns"] = self.cmd_rx_ns[:n]
+        out["plant_compute_ns"] = self.compute_ns[:n]
+        out["switch_s"] = self.switch_s[:n]
+        out["answered"] = self.answered[:n]
+        return out
+
+
+Sender = Callable[[Frame], None]
+Receiver = Callable[[float], "Frame | None"]
+
+
+@dataclass
+class PlantRunSettings:
+    mode: str = "lockstep"
+    lockstep_timeout_s: float = 2.0  # give up on a silent controller after this long
+    lockstep_retries: int = 3  # resend the sensor frame this often before giving up
+    compute_margin_s: float = 0.0  # realtime: stop waiting this long before the next deadline
+    start_delay_s: float = 0.2  # realtime: first deadline this long after start
+
+
+def run_plant(
+    emu: PlantEmulator,
+    send: Sender,
+    recv: Receiver,
+    settings: PlantRunSettings,
+    clock: Clock | None = None,
+    on_sample: Callable[[int], None] | None = None,
+) -> None:
+    """The emulator's loop: read -> step -> write, until the scenario's samples are done."""
+    clock = clock or MonotonicClock()
+    period_ns = round(emu.period_s * NS)
+    lock = settings.mode == "lockstep"
+    if settings.mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}")
+    margin_ns = round(settings.compute_margin_s * NS) if settings.compute_margin_s else None
+    start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
+    compute_ewma = 0.0
+    while not emu.finished:
+        k = emu.k
+        deadline = start + k * period_ns
+        if not lock:
+            clock.sleep_until_ns(deadline)
+        else:
+            deadline = clock.now_ns()
+        t_tx = clock.now_ns()
+        emu.sensor_tx_ns[k] = t_tx
+        frames = emu.sensor_frames()
+        for f in frames:
+            send(f)
+        for f in emu.telemetry_frames():
+            send(f)
+        if lock:
+            _wait_lockstep(emu, frames, send, recv, clock, deadline, settings)
+        else:
+            margin = margin_ns if margin_ns is not None else int(compute_ewma * 1.5) + 150_000
+            cutoff = deadline + period_ns - margin
+            while not emu.has_answer():
+                now = clock.now_ns()
+                if now >= cutoff:
+                    break
+                got = recv((cutoff - now) / NS)
+                if got is not None:
+                    t_rx = clock.now_ns()
+                    emu.on_frame(got, (t_rx - deadline) / NS)
+                    if emu.has_answer():
+                        emu.cmd_rx_ns[k] = t_rx
+        emu.advance(lockstep=lock)
+        compute_ewma = 0.9 * compute_ewma + 0.1 * float(emu.compute_ns[k])
+        if on_sample is not None:
+            on_sample(k)
+
+
+def _wait_lockstep(
+    emu: PlantEmulator,
+    frames: list[Frame],
+    send: Sender,
+    recv: Receiver,
+    clock: Clock,
+    t_sent_ns: int,
+    settings: PlantRunSettings,
+) -> None:
+    k = emu.k
+    tries = 0
+    give_up = t_sent_ns + round(settings.lockstep_timeout_s * NS)
+    while not emu.has_answer():
+        now = clock.now_ns()
+        if now >= give_up:
+            tries += 1
+            if tries > settings.lockstep_retries:
+                raise PeerTimeout(
+                    f"no command answering sample {k} within "
+                    f"{settings.lockstep_timeout_s * (settings.lockstep_retries + 1):g} s: "
+                    "is the controller running on the same bus, profile and rate?"
+                )
+            emu.counters.add("sensor_retransmissions")
+            for f in frames:
+                send(f)
+            give_up = now + round(settings.lockstep_timeout_s * NS)
+            continue
+        got = recv(min(0.05, (give_up - now) / NS))
+        if got is not None:
+            t_rx = clock.now_ns()
+            emu.on_frame(got, 0.0)
+            if emu.has_answer():
+                emu.cmd_rx_ns[k] = t_rx

@@ -1,0 +1,542 @@
+"""The two bus processes (``hil plant``, ``hil controller``) and ``hil run``, which starts both.
+
+``hil run`` resolves one bus configuration, starts the controller, waits until it listens,
+starts the emulator, waits for the scenario to end, stops both (also on Ctrl-C or failure: no
+process is left behind), reads what each wrote and reports like ``hil sim``, plus the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.controllers import CONTROLLER_NAMES, ControllerConfig, make_controller
+from hil.bus import (
+    BusConfig,
+    add_bus_options,
+    id_filters,
+    open_bus,
+    parse_bus_kwargs,
+    resolve_bus_config,
+)
+from hil.codec import Codec, load_profile
+from hil.controller_node import ControllerNode, ControllerRunSettings, run_controller
+from hil.errors import HilError
+from hil.io import BusPort
+from hil.plant_node import MODES, PlantEmulator, PlantRunSettings, run_plant
+from hil.scenario_args import log, scenario_from_args
+from hil.sim import CONTROLLER_SERIES, PLANT_SERIES, Scenario, SimResult, merge_series
+
+READY = "HIL-CONTROLLER-READY"
+
+
+# --------------------------------------------------------------------------- shared helpers
+
+
+def bus_config_from_args(args: argparse.Namespace, udp_port: int | None = None) -> BusConfig:
+    return resolve_bus_config(
+        interface=args.interface,
+        channel=args.channel,
+        bitrate=args.bitrate,
+        config_file=args.can_config,
+        kwargs=parse_bus_kwargs(args.bus_kwarg),
+        udp_port=udp_port,
+    )
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
+    tmp.replace(path)
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    tmp.replace(path)
+
+
+class _StopFlag:
+    """SIGTERM/SIGINT set a flag; the loops look at it between frames."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._set)
+            signal.signal(signal.SIGINT, self._set)
+
+    def _set(self, *_: object) -> None:
+        self.stop = True
+
+
+# --------------------------------------------------------------------------- hil plant
+
+
+def add_plant_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--profile",
+        default="default",
+        help="device profile: 'default', 'canopen' or a TOML path (default: default)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        default="realtime",
+        help="realtime: wall clock, like a rig; lockstep: sample k+1 only after the "
+        "command answering k arrived (deterministic)",
+    )
+    p.add_argument(
+        "--telemetry-every",
+        type=int,
+        default=10,
+        help="publish telemetry every N samples (default 10; 0: never)",
+    )
+    p.add_argument(
+        "--start-delay-s",
+        type=float,
+        default=0.2,
+        help="realtime: first sample this long after start (default 0.2)",
+    )
+    p.add_argument(
+        "--lockstep-timeout-s",
+        type=float,
+        default=2.0,
+        help="lockstep: resend the sample after this long without an answer (default 2)",
+    )
+    p.add_argument(
+        "--out", default="out/plant", help="directory for plant.json/.npz (default out/plant)"
+    )
+    p.add_argument(
+        "--log",
+        default=None,
+        help="bus log file; the extension picks the format: .log (candump), .blf, .asc "
+        "(default OUT/bus.log)",
+    )
+    p.add_argument("--no-log", action="store_true", help="do not record the bus")
+    add_bus_options(p)
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    scenario, config = scenario_from_args(args)
+    codec = Codec(load_profile(args.profile))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bus_cfg = bus_config_from_args(args)
+    log(
+        f"hil plant: {bus_cfg.describe()}, profile {args.profile}, {args.mode}, "
+        f"{scenario.rate_hz:g} Hz, {scenario.duration_s:g} s"
+    )
+    port = BusPort(
+        open_bus(bus_cfg), record=not args.no_log, channel_name=bus_cfg.channel or "can0"
+    )
+    emu = PlantEmulator(scenario, codec, telemetry_every=args.telemetry_every, config=config)
+    settings = PlantRunSettings(
+        mode=args.mode, lockstep_timeout_s=args.lockstep_timeout_s, start_delay_s=args.start_delay_s
+    )
+    every = max(1, round(scenario.rate_hz))
+    status = "done"
+
+    def progress(k: int) -> None:
+        if (k + 1) % every == 0:
+            log(
+                f"  plant: {(k + 1) / scenario.rate_hz:6.1f} / {scenario.duration_s:g} s, "
+                f"missed {emu.counters.get('missed_samples')}, rejected {emu.rejected()}"
+            )
+
+    try:
+        run_plant(emu, port.send, port.recv, settings, on_sample=progress)
+    except HilError as exc:
+        status = f"error: {exc}"
+        log(f"hil plant: {exc}")
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        result = emu.result()
+        result.update(
+            {
+                "status": status,
+                "bus": port.stats(),
+                "bus_config": dataclasses.asdict(bus_cfg),
+                "profile": args.profile,
+                "mode": args.mode,
+            }
+        )
+        if not args.no_log:
+            log_path = Path(args.log) if args.log else out / "bus.log"
+            result["log"] = str(log_path)
+            result["log_frames"] = port.write_log(log_path)
+        _write_npz(out / "plant.npz", emu.arrays())
+        _write_json(out / "plant.json", result)
+        port.close()
+    return 0 if status == "done" else 1
+
+
+# --------------------------------------------------------------------------- hil controller
+
+
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller",
+        default="ofdesc",
+        choices=CONTROLLER_NAMES,
+        help="algorithm (default ofdesc)",
+    )
+    p.add_argument(
+        "--profile",
+        default="default",
+        help="device profile: 'default', 'canopen' or a TOML path (default: default)",
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=1000.0,
+        help="sample rate of the position frames, Hz (default 1000)",
+    )
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="stop after answering this much (default: run until idle or stopped)",
+    )
+    p.add_argument("--trajectory", default="sine", help="reference trajectory (see hil sim --help)")
+    p.add_argument(
+        "--discretisation",
+        choices=("exact", "euler"),
+        default="exact",
+        help="observer discretisation (default exact)",
+    )
+    p.add_argument(
+        "--no-load-estimate",
+        action="store_true",
+        help="OFDESC: leave d1_hat out of the supply pressure law",
+    )
+    p.add_argument(
+        "--status-every",
+        type=int,
+        default=10,
+        help="publish status every N samples (default 10; 0: never)",
+    )
+    p.add_argument(
+        "--idle-timeout-s",
+        type=float,
+        default=10.0,
+        help="stop when no position frame arrived for this long (default 10)",
+    )
+    p.add_argument("--out", default=None, help="directory for controller.json/.npz (default: none)")
+    add_bus_options(p)
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    from controller.trajectory import parse_trajectory
+
+    codec = Codec(load_profile(args.profile))
+    base = ControllerConfig()
+    config = dataclasses.replace(
+        base,
+        observer=dataclasses.replace(base.observer, discretisation=args.discretisation),
+        supply=dataclasses.replace(base.supply, use_load_estimate=not args.no_load_estimate),
+    )
+    period = 1.0 / args.rate_hz
+    ctrl = make_controller(args.controller, config, parse_trajectory(args.trajectory), period)
+    samples = round(args.duration_s * args.rate_hz) if args.duration_s else None
+    node = ControllerNode(ctrl, codec, period, samples=samples, status_every=args.status_every)
+    bus_cfg = bus_config_from_args(args)
+    ids = {m.frame_id for m in codec.messages("position")}
+    port = BusPort(open_bus(bus_cfg, can_filters=id_filters(ids)))
+    log(
+        f"hil controller: {args.controller.upper()} on {bus_cfg.describe()}, profile {args.profile}"
+    )
+    flag = _StopFlag()
+    print(READY, flush=True)
+    why = "error"
+    try:
+        why = run_controller(
+            node,
+            port.send,
+            port.recv,
+            ControllerRunSettings(idle_timeout_s=args.idle_timeout_s),
+            stop=lambda: flag.stop,
+        )
+    except HilError as exc:
+        log(f"hil controller: {exc}")
+        why = f"error: {exc}"
+    finally:
+        if args.out:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            res = node.result()
+            res.update({"stopped": why, "bus": port.stats(), "controller": args.controller})
+            _write_npz(out / "controller.npz", node.arrays())
+            _write_json(out / "controller.json", res)
+        port.close()
+    log(f"hil controller: stopped ({why}) after {node.answered} samples")
+    return 0 if not why.startswith("error") else 1
+
+
+# --------------------------------------------------------------------------- hil run
+
+
+def load_run(
+    directory: Path, name: str, scenario: Scenario
+) -> tuple[SimResult, dict[str, Any], dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Rebuild a SimResult from what the emulator and the controller wrote."""
+    plant = dict(np.load(directory / "plant.npz"))
+    ctrl = dict(np.load(directory / "controller.npz"))
+    pres = json.loads((directory / "plant.json").read_text())
+    cres = json.loads((directory / "controller.json").read_text())
+    n = len(plant["t_s"])
+    ccols = {c: np.full(n, np.nan) for c in CONTROLLER_SERIES}
+    k = ctrl["k"].astype(int)
+    ok = (k >= 0) & (k < n)
+    for c in CONTROLLER_SERIES:
+        ccols[c][k[ok]] = ctrl[c][ok]
+    # reference for samples the controller never saw (so the error is still defined)
+    missing = np.isnan(ccols["yd_m"])
+    if missing.any():
+        ccols["yd_m"][missing] = [
+            scenario.trajectory.reference(float(t))[0] for t in plant["t_s"][missing]
+        ]
+    pcols = {c: plant[c] for c in PLANT_SERIES}
+    result = SimResult(
+        controller=name.upper(),
+        scenario=dataclasses.replace(scenario, duration_s=n / scenario.rate_hz),
+        series=merge_series(pcols, ccols),
+        energy_j=pres["energy_j"],
+        kinetic_change_j=pres["kinetic_change_j"],
+        steps_total=n * scenario.integrator.substeps(scenario.period_s),
+    )
+    return result, pres, cres, plant, ctrl
+
+
+def _terminate(proc: subprocess.Popen[Any] | None, grace_s: float = 5.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+def _python_args() -> list[str]:
+    return [sys.executable, "-m", "hil"]
+
+
+def run_one(
+    name: str,
+    args: argparse.Namespace,
+    bus_cfg: BusConfig,
+    scenario: Scenario,
+    out: Path,
+    extra_plant: Sequence[str] = (),
+) -> Path:
+    """Start controller and emulator for one controller; returns the directory they wrote."""
+    sub = out / name.upper()
+    sub.mkdir(parents=True, exist_ok=True)
+    for stale in ("plant.json", "plant.npz", "controller.json", "controller.npz"):
+        (sub / stale).unlink(missing_ok=True)
+    common = [
+        "--rate-hz",
+        f"{scenario.rate_hz!r}",
+        "--duration-s",
+        f"{scenario.duration_s!r}",
+        "--trajectory",
+        args.trajectory,
+        "--profile",
+        args.profile,
+        "--discretisation",
+        args.discretisation,
+        *bus_cfg.as_args(),
+    ]
+    if args.no_load_estimate:
+        common.append("--no-load-estimate")
+    ctrl_cmd = [
+        *_python_args(),
+        "controller",
+        "--controller",
+        name,
+        "--out",
+        str(sub),
+        "--idle-timeout-s",
+        "5",
+        *common,
+    ]
+    plant_cmd = [
+        *_python_args(),
+        "plant",
+        "--mode",
+        args.mode,
+        "--out",
+        str(sub),
+        "--plant",
+        args.plant,
+        "--pump-flow-lpm",
+        str(args.pump_flow_lpm),
+        "--prv-tau-s",
+        str(args.prv_tau_s),
+        "--max-step-s",
+        str(args.max_step_s),
+        "--initial-supply-bar",
+        str(args.initial_supply_bar),
+        "--log",
+        str(sub / f"bus.{args.log_format}"),
+        *common,
+        *extra_plant,
+    ]
+    if args.no_disturbance:
+        plant_cmd.append("--no-disturbance")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    ctrl = plant = None
+    try:
+        ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.PIPE, text=True, env=env)
+        _wait_ready(ctrl, timeout_s=60.0)
+        plant = subprocess.Popen(plant_cmd, env=env)
+        slack = 60.0 + (20.0 if args.mode == "realtime" else 10.0) * scenario.duration_s
+        try:
+            rc = plant.wait(slack)
+        except subprocess.TimeoutExpired:
+            raise HilError(f"the emulator did not finish within {slack:g} s") from None
+        try:
+            ctrl.wait(15.0)
+        except subprocess.TimeoutExpired:
+            _terminate(ctrl)
+        if rc != 0:
+            raise HilError(f"the emulator failed (exit {rc}); see its messages above")
+    finally:
+        _terminate(plant)
+        _terminate(ctrl)
+    return sub
+
+
+def _wait_ready(proc: subprocess.Popen[str], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.strip() == READY:
+            return
+        if not line and proc.poll() is not None:
+            raise HilError(f"the controller exited before it was ready (exit {proc.returncode})")
+    raise HilError(f"the controller was not ready within {timeout_s:g} s")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from hil import plots
+    from hil.bus import free_udp_port
+    from hil.report import build_summary, format_table, write_summary, write_timeseries
+    from hil.scenario_args import parse_controllers, prepare_out
+    from hil.timing import bus_section, format_bus, timing_section
+
+    scenario, _ = scenario_from_args(args)
+    names = parse_controllers(args.controllers)
+    out = prepare_out(args.out)
+    bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
+    log(
+        f"hil run: {', '.join(n.upper() for n in names)}, {args.mode}, {scenario.rate_hz:g} Hz, "
+        f"{scenario.duration_s:g} s, profile {args.profile}; bus: {bus_cfg.describe()}"
+    )
+    results = []
+    extras: dict[str, Any] = {"controllers": {}}
+    t0 = time.perf_counter()
+    for i, name in enumerate(names):
+        log(f"[{i + 1}/{len(names)}] {name.upper()}")
+        sub = run_one(name, args, bus_cfg, scenario, out)
+        result, pres, cres, plant, ctrl = load_run(sub, name, scenario)
+        results.append(result)
+        extras["controllers"][result.controller] = {
+            "bus": bus_section(bus_cfg, pres, cres, scenario),
+            "timing": timing_section(plant, ctrl, pres, scenario),
+            "plant_counters": pres.get("counters", {}),
+            "controller_counters": cres.get("counters", {}),
+            "dir": str(sub),
+        }
+    summary = build_summary(
+        results,
+        {
+            "mode": args.mode,
+            "profile": args.profile,
+            "interface": bus_cfg.interface,
+            "channel": bus_cfg.channel,
+            "wire_quantisation": True,
+        },
+    )
+    for name, extra in extras["controllers"].items():
+        summary["controllers"][name]["bus"] = extra["bus"]
+        summary["controllers"][name]["timing"] = extra["timing"]
+        summary["controllers"][name]["counters"] = {
+            "plant": extra["plant_counters"],
+            "controller": extra["controller_counters"],
+        }
+    first = next(iter(extras["controllers"].values()))
+    summary["bus"] = (
+        first["bus"]
+        if len(extras["controllers"]) == 1
+        else {
+            **first["bus"],
+            "per_controller": {n: e["bus"] for n, e in extras["controllers"].items()},
+        }
+    )
+    summary["timing"] = (
+        first["timing"]
+        if len(extras["controllers"]) == 1
+        else {
+            **first["timing"],
+            "per_controller": {n: e["timing"] for n, e in extras["controllers"].items()},
+        }
+    )
+    write_summary(out / "summary.json", summary)
+    write_timeseries(out, results)
+    if not args.no_plots:
+        plots.write_all(results, summary, out)
+    print(format_table(summary))
+    print(format_bus(summary))
+    log(f"wrote {out / 'summary.json'} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        default="realtime",
+        help="realtime (wall clock, like a rig; default) or lockstep (deterministic)",
+    )
+    p.add_argument(
+        "--profile",
+        default="default",
+        help="device profile: 'default', 'canopen' or a TOML path (default: default)",
+    )
+    p.add_argument(
+        "--log-format",
+        choices=("log", "blf", "asc"),
+        default="log",
+        help="bus log format: candump .log (default), BLF or ASC",
+    )
+    p.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    add_bus_options(p)
+
+
+def controller_main(argv: Sequence[str] | None = None) -> int:
+    from hil.cli import main
+
+    return main(["controller", *(sys.argv[1:] if argv is None else argv)])
+
+
+def plant_main(argv: Sequence[str] | None = None) -> int:
+    from hil.cli import main
+
+    return main(["plant", *(sys.argv[1:] if argv is None else argv)])
