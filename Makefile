@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test sim sweep bench lint clean
+.PHONY: demo test test-socketcan sim sweep bench lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -16,9 +16,10 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/hil sim --out $(OUT)/sim
+	$(BIN)/hil run --out $(OUT)/run
 
-sim: demo
+sim: $(STAMP)
+	$(BIN)/hil sim --out $(OUT)/sim
 
 sweep: $(STAMP)
 	$(BIN)/hil sweep --out $(OUT)/sweep
@@ -32,6 +33,10 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -n auto
+
+# Only the tests that need a real vcan0 (run inside the VM by .ci/run, or natively on Linux).
+test-socketcan: $(STAMP)
+	$(BIN)/python -m pytest -m socketcan tests/socketcan -rs
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -9,6 +9,7 @@ on the wall clock (``realtime``) or waiting for each answer (``lockstep``).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,7 +30,7 @@ from hil.frames import (
     encode_position,
 )
 from hil.sim import PlantRecorder, Scenario
-from plant_emulator.integrator import advance
+from plant_emulator.integrator import rk4_step
 from plant_emulator.model import N_POWER, POWER_INDEX
 
 MODES = ("realtime", "lockstep")
@@ -77,7 +78,14 @@ class PlantEmulator:
         self.valve_state = ValveState.DISABLED
         self.counters = Counters()
         self._assembler = GroupAssembler(codec, "command")
-        self._switches: list[tuple[float, tuple[float, float], int]] = []  # (t_rel, u, sample)
+        # sub-stepping of the current interval: commands switch at sub-step boundaries
+        self.n_sub = scenario.integrator.substeps(self.period_s)
+        self.h = self.period_s / self.n_sub
+        self.j = 0  # sub-steps of the current interval already integrated
+        self._u = self.applied  # command in force for the next sub-step
+        self._pending: list[tuple[int, tuple[float, float]]] = []  # (boundary, u) not yet in force
+        self._interval_ns = 0
+        self._x_start = self.x
         self.recorder = PlantRecorder(self.n, self.model, self.params, config or ControllerConfig())
         self.answered = np.zeros(self.n, dtype=bool)  # a command answering k arrived in time
         self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
@@ -167,64 +175,57 @@ class PlantEmulator:
         u1 = cmd.u1_v if cmd.mode == Mode.ACTIVE else 0.0  # not ACTIVE: spool to centre
         self.valve_state = ValveState(int(cmd.mode))
         self.applied_sample = cmd.sample
-        self._switches.append((max(t_rel_s, 0.0), (u1, cmd.u2_v), cmd.sample))
+        # in force from the first sub-step boundary at or after its arrival (never in the past)
+        boundary = max(self.j, min(self.n_sub, math.ceil(max(t_rel_s, 0.0) / self.h - 1e-9)))
+        self._pending.append((boundary, (u1, cmd.u2_v)))
         if age == 0 and self.k < self.n:
             self.answered[self.k] = True
-            self.switch_s[self.k] = max(t_rel_s, 0.0)
+            self.switch_s[self.k] = boundary * self.h
 
     def has_answer(self) -> bool:
         return self.k < self.n and bool(self.answered[self.k])
 
     # ----------------------------------------------------------------- physics
-    def advance(self, lockstep: bool = False) -> None:
-        """Integrate [t_k, t_k+1) with the commands received since t_k, then k += 1.
-
-        In lockstep the command answering k applies from t_k (as in ``hil sim``); in realtime each
-        command applies from the moment it arrived.
-        """
+    def substep(self) -> None:
+        """Integrate the next sub-step of the current interval with the command in force."""
         start = time.perf_counter_ns()
-        k, period = self.k, self.period_s
-        t0 = k * period
-        switches = sorted(self._switches)
-        self._switches = []
-        if lockstep:
-            switches = [(0.0, u, s) for (_, u, s) in switches]
+        j = self.j
+        if self._pending:
+            due = [p for p in self._pending if p[0] <= j]
+            if due:
+                self._u = due[-1][1]
+                self._pending = [p for p in self._pending if p[0] > j]
+        if j == 0:
+            self._x_start = self.x
+        t = self.k * self.period_s + j * self.h
+        self.x, dw = rk4_step(self.model, t, self.x, self._u, self.params, self.h)
+        self.energy[:] = [a + b for a, b in zip(self.energy, dw, strict=True)]
+        self.j = j + 1
+        self._interval_ns += time.perf_counter_ns() - start
+
+    def finish_interval(self) -> None:
+        """Integrate what is left of [t_k, t_k+1), record sample k, move to k + 1."""
+        k = self.k
         if not self.answered[k]:
             self.counters.add("missed_samples")
-        u = self.applied
-        # the record shows the command in force at the end of the interval (u_k when answered)
-        self.recorder.record(k, t0, self.x, switches[-1][1] if switches else u)
-        x = self.x
-        t_done = 0.0
-        for t_rel, u_new, _ in switches:
-            t_rel = min(t_rel, period)
-            if t_rel > t_done:
-                x = advance(
-                    self.model,
-                    t0 + t_done,
-                    x,
-                    u,
-                    self.params,
-                    t_rel - t_done,
-                    self.scenario.integrator,
-                    self.energy,
-                )
-                t_done = t_rel
-            u = u_new
-        x = advance(
-            self.model,
-            t0 + t_done,
-            x,
-            u,
-            self.params,
-            period - t_done,
-            self.scenario.integrator,
-            self.energy,
-        )
-        self.x = x
-        self.applied = u
-        self.compute_ns[k] = time.perf_counter_ns() - start
+        x_start = self.x if self.j == 0 else self._x_start
+        while self.j < self.n_sub:
+            self.substep()
+        self.recorder.record(k, k * self.period_s, x_start, self._u)
+        # commands that arrived too late for this interval take effect at the start of the next
+        self._pending = [(0, u) for (_, u) in self._pending]
+        self.applied = self._u
+        self.compute_ns[k] = self._interval_ns
+        self._interval_ns = 0
+        self.j = 0
         self.k += 1
+
+    def advance(self, lockstep: bool = False) -> None:
+        """Integrate the whole interval at once (lockstep: the answer applies from t_k, as in
+        ``hil sim``)."""
+        if lockstep:
+            self._pending = [(0, u) for (_, u) in self._pending]
+        self.finish_interval()
 
     # ----------------------------------------------------------------- results
     def result(self) -> dict[str, Any]:
@@ -258,7 +259,6 @@ class PlantRunSettings:
     mode: str = "lockstep"
     lockstep_timeout_s: float = 2.0  # give up on a silent controller after this long
     lockstep_retries: int = 3  # resend the sensor frame this often before giving up
-    compute_margin_s: float = 0.0  # realtime: stop waiting this long before the next deadline
     start_delay_s: float = 0.2  # realtime: first deadline this long after start
 
 
@@ -276,9 +276,7 @@ def run_plant(
     lock = settings.mode == "lockstep"
     if settings.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
-    margin_ns = round(settings.compute_margin_s * NS) if settings.compute_margin_s else None
     start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
-    compute_ewma = 0.0
     while not emu.finished:
         k = emu.k
         deadline = start + k * period_ns
@@ -295,21 +293,29 @@ def run_plant(
             send(f)
         if lock:
             _wait_lockstep(emu, frames, send, recv, clock, deadline, settings)
+            emu.advance(lockstep=True)
         else:
-            margin = margin_ns if margin_ns is not None else int(compute_ewma * 1.5) + 150_000
-            cutoff = deadline + period_ns - margin
-            while not emu.has_answer():
-                now = clock.now_ns()
-                if now >= cutoff:
-                    break
-                got = recv((cutoff - now) / NS)
-                if got is not None:
-                    t_rx = clock.now_ns()
-                    emu.on_frame(got, (t_rx - deadline) / NS)
-                    if emu.has_answer():
-                        emu.cmd_rx_ns[k] = t_rx
-        emu.advance(lockstep=lock)
-        compute_ewma = 0.9 * compute_ewma + 0.1 * float(emu.compute_ns[k])
+            # Integrate in real time, one sub-step per sub-step of wall time, polling the bus in
+            # between, so a command takes effect at the sub-step boundary after it arrived. Once
+            # the answer is in, the rest of the interval is integrated at full speed.
+            h_ns = emu.h * NS
+            while emu.j < emu.n_sub:
+                if not emu.has_answer():
+                    boundary = deadline + round((emu.j + 1) * h_ns)
+                    while not emu.has_answer():
+                        now = clock.now_ns()
+                        if now >= boundary:
+                            break
+                        got = recv((boundary - now) / NS)
+                        if got is not None:
+                            t_rx = clock.now_ns()
+                            emu.on_frame(got, (t_rx - deadline) / NS)
+                            if emu.has_answer():
+                                emu.cmd_rx_ns[k] = t_rx
+                emu.substep()
+            emu.finish_interval()
+            while (got := recv(0.0)) is not None:  # late frames: in force from the next interval
+                emu.on_frame(got, 0.0)
         if on_sample is not None:
             on_sample(k)
 

@@ -288,28 +288,28 @@ def cmd_controller(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- hil run
 
 
-def load_run(
-    directory: Path, name: str, scenario: Scenario
-) -> tuple[SimResult, dict[str, Any], dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Rebuild a SimResult from what the emulator and the controller wrote."""
-    plant = dict(np.load(directory / "plant.npz"))
-    ctrl = dict(np.load(directory / "controller.npz"))
-    pres = json.loads((directory / "plant.json").read_text())
-    cres = json.loads((directory / "controller.json").read_text())
+def result_from_records(
+    name: str,
+    scenario: Scenario,
+    plant: dict[str, np.ndarray],
+    ctrl: dict[str, np.ndarray],
+    pres: dict[str, Any],
+) -> SimResult:
+    """A SimResult from the emulator's and the controller's records of the same samples."""
     n = len(plant["t_s"])
     ccols = {c: np.full(n, np.nan) for c in CONTROLLER_SERIES}
     k = ctrl["k"].astype(int)
     ok = (k >= 0) & (k < n)
     for c in CONTROLLER_SERIES:
         ccols[c][k[ok]] = ctrl[c][ok]
-    # reference for samples the controller never saw (so the error is still defined)
+    # the reference for samples the controller never saw, so that the error is still defined
     missing = np.isnan(ccols["yd_m"])
     if missing.any():
         ccols["yd_m"][missing] = [
             scenario.trajectory.reference(float(t))[0] for t in plant["t_s"][missing]
         ]
     pcols = {c: plant[c] for c in PLANT_SERIES}
-    result = SimResult(
+    return SimResult(
         controller=name.upper(),
         scenario=dataclasses.replace(scenario, duration_s=n / scenario.rate_hz),
         series=merge_series(pcols, ccols),
@@ -317,7 +317,79 @@ def load_run(
         kinetic_change_j=pres["kinetic_change_j"],
         steps_total=n * scenario.integrator.substeps(scenario.period_s),
     )
-    return result, pres, cres, plant, ctrl
+
+
+def load_run(
+    directory: Path, name: str, scenario: Scenario
+) -> tuple[SimResult, dict[str, Any], dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Rebuild a SimResult from what the emulator and the controller wrote."""
+    try:
+        plant = dict(np.load(directory / "plant.npz"))
+        ctrl = dict(np.load(directory / "controller.npz"))
+        pres = json.loads((directory / "plant.json").read_text())
+        cres = json.loads((directory / "controller.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise HilError(f"incomplete results in {directory}: {exc}") from exc
+    return result_from_records(name, scenario, plant, ctrl, pres), pres, cres, plant, ctrl
+
+
+def run_inprocess(
+    name: str,
+    scenario: Scenario,
+    profile: str = "default",
+    mode: str = "lockstep",
+    interface: str = "virtual",
+    channel: str | None = None,
+    config: ControllerConfig | None = None,
+) -> tuple[SimResult, PlantEmulator, ControllerNode]:
+    """Emulator and controller in one process (two threads) on a python-can bus.
+
+    The same participants and runners as the two processes; for tests and notebooks.
+    """
+    import uuid
+
+    import can
+
+    config = config or ControllerConfig()
+    channel = channel or f"hil-{uuid.uuid4().hex[:8]}"
+    plant_codec = Codec(load_profile(profile))
+    ctrl_codec = Codec(load_profile(profile))
+    emu = PlantEmulator(scenario, plant_codec, config=config)
+    ctrl = make_controller(name, config, scenario.trajectory, scenario.period_s)
+    node = ControllerNode(ctrl, ctrl_codec, scenario.period_s, samples=scenario.samples)
+    plant_port = BusPort(can.Bus(interface=interface, channel=channel))
+    ids = {m.frame_id for m in ctrl_codec.messages("position")}
+    ctrl_port = BusPort(can.Bus(interface=interface, channel=channel, can_filters=id_filters(ids)))
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            run_controller(
+                node,
+                ctrl_port.send,
+                ctrl_port.recv,
+                ControllerRunSettings(idle_timeout_s=5.0, startup_timeout_s=10.0),
+            )
+        except BaseException as exc:  # surfaced to the caller below
+            errors.append(exc)
+
+    thread = threading.Thread(target=serve, name="hil-controller", daemon=True)
+    thread.start()
+    try:
+        run_plant(
+            emu,
+            plant_port.send,
+            plant_port.recv,
+            PlantRunSettings(mode=mode, lockstep_timeout_s=2.0, start_delay_s=0.05),
+        )
+        thread.join(10.0)
+    finally:
+        plant_port.close()
+        ctrl_port.close()
+    if errors:
+        raise errors[0]
+    result = result_from_records(name, scenario, emu.arrays(), node.arrays(), emu.result())
+    return result, emu, node
 
 
 def _terminate(proc: subprocess.Popen[Any] | None, grace_s: float = 5.0) -> None:

@@ -39,25 +39,19 @@ class IntegratorSettings:
 
 def rk4_step(
     model: PlantModel, t: float, x: Sequence[float], u: Input, params: PlantParams, h: float
-) -> tuple[State, State]:
+) -> tuple[State, list[float]]:
     """One classical RK4 step; returns (x_next, energy increments over the step)."""
     rhs = model.rhs
-    k1, w1 = rhs(t, x, u, params)
     half = 0.5 * h
-    x2 = tuple(xi + half * ki for xi, ki in zip(x, k1, strict=True))
-    k2, w2 = rhs(t + half, x2, u, params)
-    x3 = tuple(xi + half * ki for xi, ki in zip(x, k2, strict=True))
-    k3, w3 = rhs(t + half, x3, u, params)
-    x4 = tuple(xi + h * ki for xi, ki in zip(x, k3, strict=True))
-    k4, w4 = rhs(t + h, x4, u, params)
-    sixth = h / 6.0
-    x_next = tuple(
-        xi + sixth * (a + 2.0 * b + 2.0 * c + d)
-        for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
-    )
-    dw = tuple(
-        sixth * (a + 2.0 * b + 2.0 * c + d) for a, b, c, d in zip(w1, w2, w3, w4, strict=True)
-    )
+    k1, w1 = rhs(t, x, u, params)
+    k2, w2 = rhs(t + half, [a + half * b for a, b in zip(x, k1, strict=True)], u, params)
+    k3, w3 = rhs(t + half, [a + half * b for a, b in zip(x, k2, strict=True)], u, params)
+    k4, w4 = rhs(t + h, [a + h * b for a, b in zip(x, k3, strict=True)], u, params)
+    s = h / 6.0
+    x_next = [
+        a + s * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)
+    ]
+    dw = [s * (b + 2.0 * (c + d) + e) for b, c, d, e in zip(w1, w2, w3, w4, strict=True)]
     return model.project(x_next, u, params), dw
 
 
@@ -84,6 +78,5 @@ def advance(
     for i in range(n):
         state, dw = rk4_step(model, t + i * h, state, u, params, h)
         if energy is not None:
-            for j in range(N_POWER):
-                energy[j] += dw[j]
+            energy[:] = [a + b for a, b in zip(energy, dw, strict=True)]
     return state

@@ -129,19 +129,53 @@ def _pump_terms(ps: float, qs: float, p: PlantParams) -> tuple[float, float]:
 
 
 def physical_rhs(t: float, x: Sequence[float], u: Input, p: PlantParams) -> tuple[State, State]:
-    """Physical model: derivative of (y, v, p1, p2, ps) and the power terms."""
+    """Physical model: derivative of (y, v, p1, p2, ps) and the power terms.
+
+    Written flat (helpers inlined, parameters read once) because it is the innermost loop of
+    every simulation: it runs four times per RK4 sub-step.
+    """
     y, v, p1, p2, ps_state = x[0], x[1], x[2], x[3], x[4]
     u1 = u[0]
-    ps = ps_state if p.prv_time_constant_s > 0.0 else p.supply_pressure_command_pa(u[1])
+    tau = p.prv_time_constant_s
+    if tau > 0.0:
+        ps = ps_state
+        dps = (p.supply_pressure_command_pa(u[1]) - ps) / tau
+    else:
+        ps = p.supply_pressure_command_pa(u[1])
+        dps = 0.0
     a1, a2, m = p.area_piston_m2, p.area_rod_side_m2, p.mass_kg
     dist = p.disturbance
-    d1 = dist.d1(t)
-    big_d1 = m * dist.d2(t) / (a1 + a2)  # D1 = -D2
-    q1, q2, qs, qr, th_in, th_out = _valve_flows(u1, ps, p1, p2, p)
-    f_stop = _end_stop_force(y, v, p)
+    d1 = dist.d1_amp_mps2 * math.sin(dist.d1_omega_radps * t)
+    big_d1 = m * dist.d2_amp_mps3 * math.sin(dist.d2_omega_radps * t) / (a1 + a2)  # D1 = -D2
+    # PDV (eqs 2-4), regularised orifices: Q1 into chamber 1, Q2 out of chamber 2
+    k_u = p.valve_gain * u1
+    pr = p.tank_pressure_pa
+    dpt2 = p.orifice_transition_pa * p.orifice_transition_pa
+    if u1 >= 0.0:
+        dpa = ps - p1
+        dpb = p2 - pr
+        q1 = k_u * dpa / math.sqrt(math.sqrt(dpa * dpa + dpt2))
+        q2 = k_u * dpb / math.sqrt(math.sqrt(dpb * dpb + dpt2))
+        qs, qr, th_in, th_out = q1, q2, dpa * q1, dpb * q2
+    else:
+        dpa = p1 - pr
+        dpb = ps - p2
+        q1 = k_u * dpa / math.sqrt(math.sqrt(dpa * dpa + dpt2))
+        q2 = k_u * dpb / math.sqrt(math.sqrt(dpb * dpb + dpt2))
+        qs, qr, th_in, th_out = -q2, -q1, -dpb * q2, -dpa * q1
+    # end stops: a spring-damper that only pushes
+    if y > p.stroke_max_m:
+        f_stop = min(0.0, -p.end_stop_stiffness_npm * (y - p.stroke_max_m) - p.end_stop_damping_nspm * v)
+    elif y < p.stroke_min_m:
+        f_stop = max(0.0, p.end_stop_stiffness_npm * (p.stroke_min_m - y) - p.end_stop_damping_nspm * v)
+    else:
+        f_stop = 0.0
     f_hyd = p1 * a1 - p2 * a2
-    dv = (f_hyd - p.damping_nspm * v + f_stop) / m + d1
-    vol1, vol2 = _volumes(y, p)
+    b = p.damping_nspm
+    dv = (f_hyd - b * v + f_stop) / m + d1
+    v01, v02 = p.dead_volume_piston_m3, p.dead_volume_rod_side_m3
+    vol1 = max(v01 + a1 * y, 0.05 * v01)  # guard inside an end stop (sub-mm penetration)
+    vol2 = max(v02 - a2 * y, 0.05 * v02)
     be = p.bulk_modulus_pa
     leak = p.leakage_m5_per_ns * (p1 - p2)
     dp1 = be / vol1 * (q1 - a1 * v - leak) + big_d1
@@ -151,25 +185,26 @@ def physical_rhs(t: float, x: Sequence[float], u: Input, p: PlantParams) -> tupl
         dp1 = 0.0
     if p2 <= pmin and dp2 < 0.0:
         dp2 = 0.0
-    overflow, deficit = _pump_terms(ps, qs, p)
+    spare = p.pump_flow_m3ps - qs
+    overflow, deficit = (ps * spare, 0.0) if spare >= 0.0 else (0.0, -ps * spare)
     powers = (
         ps,
         ps * p.pump_flow_m3ps,
-        ps * qs - p.tank_pressure_pa * qr,
+        ps * qs - pr * qr,
         th_in,
         th_out,
         p1 * q1 - p2 * q2,
         f_hyd * v,
         leak * (p1 - p2),
         p1 * vol1 / be * (dp1 - big_d1) + p2 * vol2 / be * (dp2 + big_d1),
-        p.damping_nspm * v * v,
+        b * v * v,
         -m * d1 * v,
         -f_stop * v,
         overflow,
         deficit,
         qs,
     )
-    return (v, dv, dp1, dp2, _prv_rate(ps_state, u, p)), powers
+    return (v, dv, dp1, dp2, dps), powers
 
 
 def physical_project(x: Sequence[float], u: Input, p: PlantParams) -> State:

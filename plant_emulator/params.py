@@ -37,7 +37,7 @@ def _require_nonnegative(obj: object, *names: str) -> None:
             raise ParameterError(f"{type(obj).__name__}.{name} must be >= 0, got {value!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class DisturbanceParams:
     """The scenario's disturbances (paper Section 6).
 
@@ -64,7 +64,7 @@ class DisturbanceParams:
 NO_DISTURBANCE = DisturbanceParams(0.0, 0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class PlantParams:
     """Single-rod cylinder, PDV and PRV. Defaults are the paper's Table 1.
 

@@ -1,0 +1,17 @@
+"""Shared test configuration: tests marked ``socketcan`` need a real vcan0."""
+
+import pytest
+
+from hil.bus import socketcan_available
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if socketcan_available("vcan0"):
+        return
+    skip = pytest.mark.skip(
+        reason="needs SocketCAN with vcan0 up (this kernel has no AF_CAN or no vcan0); "
+        "run 'python3 scripts/vcan_vm.py run -- make test-socketcan' or see README"
+    )
+    for item in items:
+        if "socketcan" in item.keywords:
+            item.add_marker(skip)

@@ -1,0 +1,76 @@
+"""Real SocketCAN on vcan0: codec frames through the kernel, kernel filters, a lockstep loop.
+
+Skipped (with the reason) where the kernel has no AF_CAN or vcan0 does not exist.
+"""
+
+import can
+import numpy as np
+import pytest
+
+from hil.bus import BusConfig, id_filters, open_bus
+from hil.codec import Codec, load_profile
+from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
+from hil.io import BusPort
+from hil.run import run_inprocess
+from hil.sim import Scenario, simulate
+from hil.wire import WireModel
+
+pytestmark = pytest.mark.socketcan
+VCAN = BusConfig("socketcan", "vcan0")
+
+
+def test_codec_frames_travel_through_vcan0_unchanged() -> None:
+    codec = Codec(load_profile("default"))
+    tx = BusPort(open_bus(VCAN))
+    rx = BusPort(open_bus(VCAN))
+    try:
+        frames = encode_position(codec, PositionSample(77, 0.0421)) + encode_command(
+            codec, ValveCommand(77, -2.5, 3.3)
+        )
+        for f in frames:
+            tx.send(f)
+        got = [rx.recv(2.0) for _ in frames]
+        assert got == frames
+        decoded = [Codec(load_profile("default")).decode(*g) for g in got if g is not None]
+        assert decoded[0].fields["position_m"] == pytest.approx(0.0421, abs=1e-7)
+        assert decoded[1].fields["u1_v"] == pytest.approx(-2.5)
+    finally:
+        tx.close()
+        rx.close()
+
+
+def test_kernel_receive_filters_drop_other_ids() -> None:
+    codec = Codec(load_profile("default"))
+    tx = BusPort(open_bus(VCAN))
+    rx = BusPort(open_bus(VCAN, can_filters=id_filters({0x100})))
+    try:
+        tx.send(encode_command(codec, ValveCommand(1, 1.0, 1.0))[0])  # 0x110: filtered out
+        tx.send(encode_position(codec, PositionSample(1, 0.01))[0])  # 0x100: passes
+        first = rx.recv(2.0)
+        assert first is not None and first.arbitration_id == 0x100
+        assert rx.recv(0.2) is None
+    finally:
+        tx.close()
+        rx.close()
+
+
+def test_lockstep_loop_on_vcan0_equals_offline() -> None:
+    sc = Scenario(duration_s=0.3)
+    result, emu, _ = run_inprocess("ofdesc", sc, interface="socketcan", channel="vcan0")
+    wire = WireModel("default")
+    offline = simulate("ofdesc", sc, measure=wire.measure, actuate=wire.actuate)
+    np.testing.assert_array_equal(result.series["y_m"], offline.series["y_m"])
+    np.testing.assert_array_equal(result.series["u1_v"], offline.series["u1_v"])
+    assert emu.result()["missed_samples"] == 0
+
+
+def test_error_frames_are_counted_not_fatal() -> None:
+    port = BusPort(open_bus(VCAN))
+    tx = can.Bus(interface="socketcan", channel="vcan0")
+    try:
+        tx.send(can.Message(arbitration_id=0x20000080, is_error_frame=True, data=bytes(8)))
+        assert port.recv(1.0) is None
+        assert port.counters.get("error_frames") + port.frames_rx <= 1
+    finally:
+        tx.shutdown()
+        port.close()

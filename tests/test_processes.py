@@ -1,0 +1,223 @@
+"""Two processes over udp_multicast: ``hil run`` end to end, logs that standard tools read,
+clean shutdown. Lockstep only: these tests assert results, never timing."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+from hil.sim import Scenario, simulate
+from hil.wire import WireModel
+
+ROOT = Path(__file__).resolve().parent.parent
+HIL = [sys.executable, "-m", "hil"]
+
+
+def _children_with(marker: str) -> list[int]:
+    """PIDs of processes whose command line mentions ``marker`` (our output directory)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if marker in cmd:
+                pids.append(int(entry.name))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    proc = subprocess.run(
+        [
+            *HIL,
+            "run",
+            "--mode",
+            "lockstep",
+            "--interface",
+            "udp_multicast",
+            "--controllers",
+            "ofdc,ofdesc",
+            "--duration-s",
+            "1.5",
+            "--out",
+            str(out),
+            "--no-plots",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def test_lockstep_over_udp_multicast_matches_offline(lockstep_run: Path) -> None:
+    summary = json.loads((lockstep_run / "summary.json").read_text())
+    wire = WireModel("default")
+    sc = Scenario(duration_s=1.5)
+    for name in ("OFDC", "OFDESC"):
+        off = simulate(name.lower(), sc, measure=wire.measure, actuate=wire.actuate)
+        from hil.report import controller_metrics
+
+        ref = controller_metrics(off)
+        got = summary["controllers"][name]
+        assert got["max_abs_error_mm"] == pytest.approx(ref["max_abs_error_mm"], rel=0.01)
+        assert got["rms_error_mm"] == pytest.approx(ref["rms_error_mm"], rel=0.01)
+        for key in ("supply", "drawn", "throttle_in", "throttle_out"):
+            assert got["energy_kj"][key] == pytest.approx(ref["energy_kj"][key], rel=0.01)
+        assert got["timing"]["missed_samples"] == 0
+        assert got["timing"]["samples"] == 1500
+        assert got["bus"]["interface"] == "udp_multicast"
+        assert got["bus"]["e2e_errors"] == 0
+
+
+def test_summary_has_the_documented_keys(lockstep_run: Path) -> None:
+    s = json.loads((lockstep_run / "summary.json").read_text())
+    for key in ("interface", "channel", "frames", "load_pct", "e2e_errors", "log"):
+        assert key in s["bus"], key
+    for key in ("samples", "missed_samples"):
+        assert key in s["timing"], key
+    c = s["controllers"]["OFDESC"]
+    for key in (
+        "supply",
+        "drawn",
+        "throttle_in",
+        "throttle_out",
+        "cylinder",
+        "mechanical",
+        "overflow",
+    ):
+        assert key in c["energy_kj"]
+    assert 0.0 < s["bus"]["load_pct"] < 60.0
+    assert s["settings"]["mode"] == "lockstep"
+
+
+def test_log_decodes_with_cantools_and_python_can(lockstep_run: Path) -> None:
+    log = lockstep_run / "OFDESC" / "bus.log"
+    db = cantools.database.load_file(str(ROOT / "dbc" / "hil_ehs.dbc"))
+    names: dict[str, int] = {}
+    samples = set()
+    for msg in can.LogReader(str(log)):
+        decoded = db.decode_message(msg.arbitration_id, msg.data)
+        name = db.get_message_by_frame_id(msg.arbitration_id).name
+        names[name] = names.get(name, 0) + 1
+        if name == "SensorPosition":
+            samples.add(decoded["SampleCounter"])
+            assert -0.2 <= decoded["Position"] <= 0.2
+    assert names["SensorPosition"] == 1500 and names["ValveCommand"] == 1500
+    assert samples == set(range(1500))
+    # cantools' own command-line decoder, outside the project's code
+    text = log.read_text().splitlines()[:50]
+    proc = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(ROOT / "dbc" / "hil_ehs.dbc")],
+        input="\n".join(text) + "\n",
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0
+    assert "SensorPosition(" in proc.stdout and "ValveCommand(" in proc.stdout
+
+
+def test_log_replays_with_can_player(lockstep_run: Path, tmp_path: Path) -> None:
+    head = tmp_path / "head.log"
+    head.write_text(
+        "\n".join((lockstep_run / "OFDESC" / "bus.log").read_text().splitlines()[:200]) + "\n"
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "can.player",
+            "-i",
+            "virtual",
+            "-c",
+            "replay",
+            "--ignore-timestamps",
+            str(head),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_same_controller_command_on_canopen_profile(tmp_path: Path) -> None:
+    """Only arguments change between the default and the CANopen-style network."""
+    out = tmp_path / "co"
+    proc = subprocess.run(
+        [
+            *HIL,
+            "run",
+            "--mode",
+            "lockstep",
+            "--interface",
+            "udp_multicast",
+            "--profile",
+            "canopen",
+            "--controllers",
+            "ofdesc",
+            "--duration-s",
+            "1.0",
+            "--out",
+            str(out),
+            "--no-plots",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    ids = set(s["bus"]["frames_by_id"])
+    assert {"0x185", "0x210", "0x211"} <= ids
+    assert "0x100" not in ids and "0x110" not in ids
+    assert s["controllers"]["OFDESC"]["timing"]["missed_samples"] == 0
+    assert s["controllers"]["OFDESC"]["max_abs_error_mm"] < 0.1
+
+
+def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
+    out = tmp_path / "intr"
+    proc = subprocess.Popen(
+        [
+            *HIL,
+            "run",
+            "--mode",
+            "lockstep",
+            "--interface",
+            "udp_multicast",
+            "--controllers",
+            "ofdesc",
+            "--duration-s",
+            "30",
+            "--out",
+            str(out),
+            "--no-plots",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(_children_with(str(out))) < 3:
+        time.sleep(0.2)  # waiting for the children to exist, not for simulated time
+    assert len(_children_with(str(out))) >= 3, "hil run did not start both processes"
+    proc.send_signal(signal.SIGINT)
+    proc.wait(60)
+    assert proc.returncode != 0
+    time.sleep(0.5)
+    assert _children_with(str(out)) == []
