@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from plant_emulator.errors import ParameterError
-from plant_emulator.model import N_POWER, Input, PlantModel, State
+from plant_emulator.model import Input, PlantModel, State
 from plant_emulator.params import PlantParams
 
 #: Default integrator step. The stiffest mode is the orifice's laminar band
@@ -67,7 +67,7 @@ def advance(
 ) -> State:
     """Advance the plant by ``interval_s`` with the input held (ZOH).
 
-    ``energy`` (length :data:`N_POWER`), if given, is incremented in place with the integrals of
+    ``energy`` (length ``N_POWER``), if given, is incremented in place with the integrals of
     the power terms over the interval.
     """
     if interval_s <= 0.0:

@@ -48,7 +48,7 @@ def _emulator() -> tuple[PlantEmulator, Codec]:
 
 
 def test_emulator_rejects_and_counts_bad_command_frames() -> None:
-    emu, codec = _emulator()
+    emu, _ = _emulator()
     sender = Codec(load_profile("default"))
     (good,) = encode_command(sender, ValveCommand(0, 4.0, 2.0))
     bad_crc = Frame(good.arbitration_id, bytes([good.data[0] ^ 0xFF, *good.data[1:]]))
@@ -84,7 +84,7 @@ def test_emulator_ignores_stale_and_future_commands() -> None:
 
 
 def test_sensor_frame_carries_the_true_position_at_dbc_resolution() -> None:
-    emu, codec = _emulator()
+    emu, _ = _emulator()
     (f,) = emu.sensor_frames()
     part = Codec(load_profile("default")).decode(*f)
     assert part.sample == 0 and part.fields["position_m"] == pytest.approx(emu.x[0], abs=1e-7)
