@@ -133,6 +133,7 @@ class ExtendedStateObserver:
         self._gy = tuple(float(v) for v in gy)
         self._gs = tuple(float(v) for v in gs)
         self._gf = tuple(float(v) for v in gf)
+        self._rows = tuple(zip(self._phi, self._gy, self._gs, self._gf, strict=True))
         self.z: list[float] = [0.0] * self.n
         self._y_prev = 0.0
 
@@ -156,14 +157,22 @@ class ExtendedStateObserver:
     def update(self, y_m: float, u1_v: float, ps_pa: float) -> None:
         """Advance one sample: from the previous measurement to ``y_m``."""
         f_held = self.held_input(u1_v, ps_pa)
-        z = self.z
         y0 = self._y_prev
         dy = y_m - y0
-        phi, gy, gs, gf = self._phi, self._gy, self._gs, self._gf
-        self.z = [
-            sum(phi[i][j] * z[j] for j in range(self.n)) + gy[i] * y0 + gs[i] * dy + gf[i] * f_held
-            for i in range(self.n)
-        ]
+        z = self.z
+        # unrolled z' = Phi z + G_y y0 + G_s dy + G_f f: this runs once per sample in real time
+        if self.n == 5:
+            z0, z1, z2, z3, z4 = z
+            self.z = [
+                r[0] * z0 + r[1] * z1 + r[2] * z2 + r[3] * z3 + r[4] * z4 + a * y0 + b * dy + c * f_held
+                for r, a, b, c in self._rows
+            ]
+        else:
+            z0, z1, z2, z3 = z
+            self.z = [
+                r[0] * z0 + r[1] * z1 + r[2] * z2 + r[3] * z3 + a * y0 + b * dy + c * f_held
+                for r, a, b, c in self._rows
+            ]
         self._y_prev = y_m
 
     def x2_rate(self, y_m: float) -> float:

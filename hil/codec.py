@@ -392,33 +392,41 @@ class Codec:
     ) -> Frame:
         le = 0
         be = 0
-
-        def put(sig: CompiledSignal, raw: int) -> None:
-            nonlocal le, be
+        for logical, sig in m.fields.items():
+            if logical in values:
+                raw = sig.to_raw(values[logical], m.name)
+            elif sig.minimum is not None and sig.minimum > 0:  # keep absent fields in range
+                raw = sig.to_raw(sig.minimum * sig.si_per_unit, m.name)
+            else:
+                continue
             if sig.big_endian:
                 be |= raw << sig.shift
             else:
                 le |= raw << sig.shift
-
-        for logical, sig in m.fields.items():
-            if logical in values:
-                put(sig, sig.to_raw(values[logical], m.name))
-            elif sig.minimum is not None and sig.minimum > 0:  # keep absent fields in range
-                put(sig, sig.to_raw(sig.minimum * sig.si_per_unit, m.name))
         if m.sample is not None:
             if sample is None:
                 raise EncodeError(f"{m.name}: a sample counter is required")
-            put(m.sample, sample % SAMPLE_MODULUS)
+            raw = sample % SAMPLE_MODULUS
+            if m.sample.big_endian:
+                be |= raw << m.sample.shift
+            else:
+                le |= raw << m.sample.shift
         if m.alive is not None:
-            put(m.alive, self._alive[m.name])
-            self._alive[m.name] = (self._alive[m.name] + 1) % COUNTER_MODULUS
+            raw = self._alive[m.name]
+            if m.alive.big_endian:
+                be |= raw << m.alive.shift
+            else:
+                le |= raw << m.alive.shift
+            self._alive[m.name] = (raw + 1) % COUNTER_MODULUS
         n = m.length
-        data = bytearray(
-            (le | int.from_bytes(be.to_bytes(n, "big"), "little")).to_bytes(n, "little")
-        )
-        if m.crc_byte is not None and m.data_id is not None:
-            data[m.crc_byte] = e2e_p01_crc(m.data_id, data[: m.crc_byte] + data[m.crc_byte + 1 :])
-        return Frame(m.frame_id, bytes(data), m.is_extended)
+        if be:
+            le |= int.from_bytes(be.to_bytes(n, "big"), "little")
+        data = le.to_bytes(n, "little")
+        cb = m.crc_byte
+        if cb is not None and m.data_id is not None:
+            crc = e2e_p01_crc(m.data_id, data[:cb] + data[cb + 1 :])
+            data = data[:cb] + bytes((crc,)) + data[cb + 1 :]
+        return Frame(m.frame_id, data, m.is_extended)
 
     def decode(self, arbitration_id: int, data: bytes, is_extended_id: bool = False) -> DecodedPart:
         """Decode one received frame; :class:`DecodeError` with a ``reason`` if it is unusable."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,11 +22,40 @@ from hil.plant_node import Counters
 MAX_CONSECUTIVE_SEND_ERRORS = 50
 
 
-class BusPort:
-    """A python-can bus seen as frames, with counters, bit accounting and an optional record."""
+def _spin_until(now_ns: Callable[[], int]) -> Callable[[int], None]:
+    def wait(deadline_ns: int) -> None:
+        while now_ns() < deadline_ns:
+            pass
 
-    def __init__(self, bus: can.BusABC, record: bool = False, channel_name: str = "can0") -> None:
+    return wait
+
+
+class BusPort:
+    """A python-can bus seen as frames, with counters, bit accounting and an optional record.
+
+    With ``wire_bitrate`` set, received frames are delivered only when a real bus at that bit
+    rate would have finished transmitting them: each frame starts when it arrived or when the
+    wire became free (arbitration wait behind the frame in flight, first come first served),
+    and lasts its exact stuffed bit count. Frames this port sends occupy the wire too. The model
+    adds the wire's latency on top of the transport's own (vcan, udp_multicast).
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        record: bool = False,
+        channel_name: str = "can0",
+        wire_bitrate: int | None = None,
+        now_ns: Callable[[], int] = time.monotonic_ns,
+        wait_until_ns: Callable[[int], None] | None = None,
+    ) -> None:
         self.bus = bus
+        self.wire_bitrate = wire_bitrate
+        self._now_ns = now_ns
+        self._wait_until_ns = wait_until_ns or _spin_until(now_ns)
+        self._wire_free_ns = 0
+        self._held: deque[tuple[int, Frame]] = deque()  # received, still "on the wire"
+        self.wire_wait_ns = 0  # total delay the model added
         self.counters = Counters()
         self.channel_name = channel_name
         self._record: list[tuple[float, Frame, bool]] | None = [] if record else None
@@ -53,6 +83,9 @@ class BusPort:
                 ) from exc
             return
         self._send_errors_in_row = 0
+        if self.wire_bitrate:
+            start = max(self._now_ns(), self._wire_free_ns)
+            self._wire_free_ns = start + self._wire_ns(frame)
         self._recent_tx.append((frame.arbitration_id, frame.data))
         self.frames_tx += 1
         self.bits_tx += frame_bits(frame.arbitration_id, frame.data, frame.is_extended_id)
@@ -60,7 +93,38 @@ class BusPort:
         if self._record is not None:
             self._record.append((time.monotonic() + self._epoch_offset, frame, False))
 
+    def _wire_ns(self, frame: Frame) -> int:
+        assert self.wire_bitrate
+        bits = frame_bits(frame.arbitration_id, frame.data, frame.is_extended_id)
+        return bits * 1_000_000_000 // self.wire_bitrate
+
     def recv(self, timeout_s: float) -> Frame | None:
+        if not self.wire_bitrate:
+            return self._recv(timeout_s)
+        deadline = self._now_ns() + int(max(timeout_s, 0.0) * 1e9)
+        while True:
+            if self._held:
+                due, frame = self._held[0]
+                if due <= deadline:
+                    if due > self._now_ns():
+                        self._wait_until_ns(due)
+                    self._held.popleft()
+                    return frame
+            now = self._now_ns()
+            remaining = deadline - now
+            wait = remaining if not self._held else min(remaining, self._held[0][0] - now)
+            got = self._recv(max(wait, 0) / 1e9)
+            if got is not None:
+                t = self._now_ns()
+                start = max(t, self._wire_free_ns)
+                self._wire_free_ns = start + self._wire_ns(got)
+                self.wire_wait_ns += self._wire_free_ns - t
+                self._held.append((self._wire_free_ns, got))
+                continue
+            if self._now_ns() >= deadline and (not self._held or self._held[0][0] > deadline):
+                return None
+
+    def _recv(self, timeout_s: float) -> Frame | None:
         try:
             msg = self.bus.recv(timeout=max(timeout_s, 0.0))
         except (can.CanError, OSError, ValueError) as exc:
@@ -118,6 +182,8 @@ class BusPort:
             "bits_rx": self.bits_rx,
             "frames_by_id": {f"0x{k:X}": v for k, v in sorted(self.frames_by_id.items())},
             "counters": dict(self.counters.counts),
+            "wire_model_bitrate": self.wire_bitrate,
+            "wire_wait_ns": self.wire_wait_ns,
         }
 
     def close(self) -> None:

@@ -89,7 +89,8 @@ class PlantEmulator:
         self.recorder = PlantRecorder(self.n, self.model, self.params, config or ControllerConfig())
         self.answered = np.zeros(self.n, dtype=bool)  # a command answering k arrived in time
         self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
-        self.sensor_tx_ns = np.zeros(self.n, dtype=np.int64)
+        self.sensor_tx_ns = np.zeros(self.n, dtype=np.int64)  # 0: never sent (skipped)
+        self.deadline_ns = np.zeros(self.n, dtype=np.int64)
         self.compute_ns = np.zeros(self.n, dtype=np.int64)
         self.switch_s = np.full(self.n, np.nan)
 
@@ -220,6 +221,12 @@ class PlantEmulator:
         self.j = 0
         self.k += 1
 
+    def skip_sample(self) -> None:
+        """The loop fell a whole period behind: sample k is never sent, its interval still is
+        integrated (physics does not skip), with the command in force."""
+        self.counters.add("skipped_samples")
+        self.finish_interval()
+
     def advance(self, lockstep: bool = False) -> None:
         """Integrate the whole interval at once (lockstep: the answer applies from t_k, as in
         ``hil sim``)."""
@@ -243,6 +250,7 @@ class PlantEmulator:
         n = self.k
         out = {k: v[:n] for k, v in self.recorder.cols.items()}
         out["sensor_tx_ns"] = self.sensor_tx_ns[:n]
+        out["deadline_ns"] = self.deadline_ns[:n]
         out["cmd_rx_ns"] = self.cmd_rx_ns[:n]
         out["plant_compute_ns"] = self.compute_ns[:n]
         out["switch_s"] = self.switch_s[:n]
@@ -260,6 +268,7 @@ class PlantRunSettings:
     lockstep_timeout_s: float = 2.0  # give up on a silent controller after this long
     lockstep_retries: int = 3  # resend the sensor frame this often before giving up
     start_delay_s: float = 0.2  # realtime: first deadline this long after start
+    catch_up: str = "skip"  # after an overrun: "skip" missed samples (sensor grid) or "burst"
 
 
 def run_plant(
@@ -277,13 +286,24 @@ def run_plant(
     if settings.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
     start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
+    if settings.catch_up not in ("skip", "burst"):
+        raise ValueError("catch_up must be 'skip' or 'burst'")
     while not emu.finished:
         k = emu.k
         deadline = start + k * period_ns
         if not lock:
+            behind = (clock.now_ns() - deadline) // period_ns
+            if behind >= 1:  # overrun: more than a whole period late for this sample
+                emu.counters.add("overruns")
+                if settings.catch_up == "skip":
+                    for _ in range(min(behind, emu.n - emu.k)):
+                        emu.deadline_ns[emu.k] = start + emu.k * period_ns
+                        emu.skip_sample()
+                    continue
             clock.sleep_until_ns(deadline)
         else:
             deadline = clock.now_ns()
+        emu.deadline_ns[k] = deadline
         t_tx = clock.now_ns()
         emu.sensor_tx_ns[k] = t_tx
         frames = emu.sensor_frames()

@@ -36,6 +36,7 @@ from hil.controller_node import ControllerNode, ControllerRunSettings, run_contr
 from hil.errors import HilError
 from hil.io import BusPort
 from hil.plant_node import MODES, PlantEmulator, PlantRunSettings, run_plant
+from hil.rt import add_rt_options, apply_realtime, machine_info, options_from_args, release_realtime
 from hil.scenario_args import log, scenario_from_args
 from hil.sim import CONTROLLER_SERIES, PLANT_SERIES, Scenario, SimResult, merge_series
 
@@ -125,7 +126,25 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
         "(default OUT/bus.log)",
     )
     p.add_argument("--no-log", action="store_true", help="do not record the bus")
+    p.add_argument(
+        "--catch-up",
+        choices=("skip", "burst"),
+        default="skip",
+        help="realtime, after an overrun of a whole period: skip the missed samples "
+        "(a sensor's fixed grid; default) or send them in a burst",
+    )
+    add_wire_time_option(p)
+    add_rt_options(p)
     add_bus_options(p)
+
+
+def add_wire_time_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--wire-time",
+        action="store_true",
+        help="delay every received frame by its transmission time at the bus bitrate "
+        "(exact stuffed bits) and the wait behind a frame in flight",
+    )
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
@@ -139,12 +158,21 @@ def cmd_plant(args: argparse.Namespace) -> int:
         f"{scenario.rate_hz:g} Hz, {scenario.duration_s:g} s"
     )
     port = BusPort(
-        open_bus(bus_cfg), record=not args.no_log, channel_name=bus_cfg.channel or "can0"
+        open_bus(bus_cfg),
+        record=not args.no_log,
+        channel_name=bus_cfg.channel or "can0",
+        wire_bitrate=bus_cfg.bitrate if args.wire_time else None,
     )
     emu = PlantEmulator(scenario, codec, telemetry_every=args.telemetry_every, config=config)
     settings = PlantRunSettings(
-        mode=args.mode, lockstep_timeout_s=args.lockstep_timeout_s, start_delay_s=args.start_delay_s
+        mode=args.mode,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        start_delay_s=args.start_delay_s,
+        catch_up=args.catch_up,
     )
+    rt_opts = options_from_args(args)
+    rt = apply_realtime(rt_opts)
+    log(f"hil plant: real-time settings: {rt.describe()}")
     every = max(1, round(scenario.rate_hz))
     status = "done"
 
@@ -163,6 +191,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         status = "interrupted"
     finally:
+        release_realtime(rt_opts)
         result = emu.result()
         result.update(
             {
@@ -171,6 +200,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
                 "bus_config": dataclasses.asdict(bus_cfg),
                 "profile": args.profile,
                 "mode": args.mode,
+                "realtime": rt.as_dict(),
+                "wire_time": bool(args.wire_time),
+                "machine": machine_info(),
             }
         )
         if not args.no_log:
@@ -235,6 +267,8 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         help="stop when no position frame arrived for this long (default 10)",
     )
     p.add_argument("--out", default=None, help="directory for controller.json/.npz (default: none)")
+    add_wire_time_option(p)
+    add_rt_options(p)
     add_bus_options(p)
 
 
@@ -254,10 +288,16 @@ def cmd_controller(args: argparse.Namespace) -> int:
     node = ControllerNode(ctrl, codec, period, samples=samples, status_every=args.status_every)
     bus_cfg = bus_config_from_args(args)
     ids = {m.frame_id for m in codec.messages("position")}
-    port = BusPort(open_bus(bus_cfg, can_filters=id_filters(ids)))
+    port = BusPort(
+        open_bus(bus_cfg, can_filters=id_filters(ids)),
+        wire_bitrate=bus_cfg.bitrate if args.wire_time else None,
+    )
     log(
         f"hil controller: {args.controller.upper()} on {bus_cfg.describe()}, profile {args.profile}"
     )
+    rt_opts = options_from_args(args)
+    rt = apply_realtime(rt_opts)
+    log(f"hil controller: real-time settings: {rt.describe()}")
     flag = _StopFlag()
     print(READY, flush=True)
     why = "error"
@@ -273,11 +313,19 @@ def cmd_controller(args: argparse.Namespace) -> int:
         log(f"hil controller: {exc}")
         why = f"error: {exc}"
     finally:
+        release_realtime(rt_opts)
         if args.out:
             out = Path(args.out)
             out.mkdir(parents=True, exist_ok=True)
             res = node.result()
-            res.update({"stopped": why, "bus": port.stats(), "controller": args.controller})
+            res.update(
+                {
+                    "stopped": why,
+                    "bus": port.stats(),
+                    "controller": args.controller,
+                    "realtime": rt.as_dict(),
+                }
+            )
             _write_npz(out / "controller.npz", node.arrays())
             _write_json(out / "controller.json", res)
         port.close()
@@ -470,6 +518,8 @@ def run_one(
     ]
     if args.no_disturbance:
         plant_cmd.append("--no-disturbance")
+    if args.plant_cpus:
+        plant_cmd += ["--cpus", args.plant_cpus]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     ctrl = plant = None
     try:
@@ -599,6 +649,20 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default="out/run", help="output directory (default out/run)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    add_wire_time_option(p)
+    g = p.add_argument_group("real-time settings of both processes (fall back with a message)")
+    g.add_argument(
+        "--rt-priority", type=int, default=0, help="SCHED_FIFO priority 1..99 (default 0)"
+    )
+    g.add_argument("--mlock", action="store_true", help="mlockall in both processes")
+    g.add_argument(
+        "--gc",
+        choices=("freeze", "disable", "default"),
+        default="freeze",
+        help="garbage collector in the loops (default freeze)",
+    )
+    g.add_argument("--plant-cpus", default=None, help="pin the emulator to these CPUs")
+    g.add_argument("--controller-cpus", default=None, help="pin the controller to these CPUs")
     add_bus_options(p)
 
 
