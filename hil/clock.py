@@ -6,8 +6,9 @@ phases: ``time.sleep`` until ``spin_s`` before the deadline, then a busy spin on
 clock. An overrun (a deadline already more than one period in the past when the loop asks for it)
 is counted; the catch-up policy decides what happens next:
 
-* ``skip`` (default): missed deadlines are dropped and the loop continues at the next deadline
-  still ahead, keeping the original phase (what a sensor does: samples are on a fixed grid).
+* ``skip`` (default): deadlines a whole period or more behind are dropped; the loop serves the
+  latest grid point that has passed (less than a period late) and continues on the original grid
+  (what a sensor does: samples stay on a fixed grid).
 * ``burst``: every missed deadline is served immediately, one after another.
 """
 
@@ -77,8 +78,9 @@ class Schedule:
     start_ns: int
     policy: str = "skip"
     index: int = 0  # the sample whose deadline is next
-    overruns: int = 0  # times the loop found itself more than a period late
+    overruns: int = 0  # episodes of being more than a period late (a stall counts once)
     skipped: int = 0  # deadlines dropped by the skip policy
+    _behind: bool = False
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -93,17 +95,20 @@ class Schedule:
         """Wait for the next deadline; returns (sample index, lateness in ns)."""
         now = self.clock.now_ns()
         deadline = self.deadline_ns(self.index)
-        if now - deadline > self.period_ns:
-            self.overruns += 1
+        late_by = now - deadline
+        if late_by <= self.period_ns:
+            self._behind = False
+        else:
+            if not self._behind:
+                self.overruns += 1
+            self._behind = self.policy == "burst"  # a burst stays behind until it caught up
             if self.policy == "skip":
+                # drop the deadlines already a period or more behind; serve the latest grid
+                # point that has passed (less than a period late)
                 behind = (now - deadline) // self.period_ns
                 self.skipped += behind
                 self.index += behind
                 deadline = self.deadline_ns(self.index)
-                if deadline < now:  # the next grid point is still behind: take the one after
-                    self.index += 1
-                    self.skipped += 1
-                    deadline = self.deadline_ns(self.index)
         self.clock.sleep_until_ns(deadline)
         late = self.clock.now_ns() - deadline
         k = self.index

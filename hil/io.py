@@ -103,14 +103,11 @@ class BusPort:
             return self._recv(timeout_s)
         deadline = self._now_ns() + int(max(timeout_s, 0.0) * 1e9)
         while True:
-            if self._held:
-                due, frame = self._held[0]
-                if due <= deadline:
-                    if due > self._now_ns():
-                        self._wait_until_ns(due)
-                    self._held.popleft()
-                    return frame
+            if self._held and self._held[0][0] <= self._now_ns():
+                return self._held.popleft()[1]
             now = self._now_ns()
+            if now >= deadline and (not self._held or self._held[0][0] > deadline):
+                return None
             remaining = deadline - now
             wait = remaining if not self._held else min(remaining, self._held[0][0] - now)
             got = self._recv(max(wait, 0) / 1e9)
@@ -121,8 +118,9 @@ class BusPort:
                 self.wire_wait_ns += self._wire_free_ns - t
                 self._held.append((self._wire_free_ns, got))
                 continue
-            if self._now_ns() >= deadline and (not self._held or self._held[0][0] > deadline):
-                return None
+            if self._held and self._held[0][0] <= deadline:
+                # nothing new arrived: the held frame is due before the caller's deadline
+                self._wait_until_ns(min(self._held[0][0], self._now_ns() + 20_000))
 
     def _recv(self, timeout_s: float) -> Frame | None:
         try:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from controller.controllers import ControllerConfig
-from hil.clock import NS, Clock, MonotonicClock
+from hil.clock import NS, Clock, MonotonicClock, Schedule
 from hil.codec import Codec, Frame, sample_delta
 from hil.errors import DecodeError, EncodeError, PeerTimeout
 from hil.frames import (
@@ -168,11 +168,11 @@ class PlantEmulator:
         if age < 0:
             self.counters.add("rejected_future_sample")
             return
-        if self.applied_sample is not None and sample_delta(cmd.sample, self.applied_sample) <= 0:
-            self.counters.add("duplicate_or_stale_commands")
-            return
         if age > 0:
-            self.counters.add("late_commands")
+            self.counters.add("late_commands")  # arrived after the period of its sample
+        if self.applied_sample is not None and sample_delta(cmd.sample, self.applied_sample) <= 0:
+            self.counters.add("duplicate_or_stale_commands")  # older than what is in force
+            return
         u1 = cmd.u1_v if cmd.mode == Mode.ACTIVE else 0.0  # not ACTIVE: spool to centre
         self.valve_state = ValveState(int(cmd.mode))
         self.applied_sample = cmd.sample
@@ -285,23 +285,21 @@ def run_plant(
     lock = settings.mode == "lockstep"
     if settings.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
-    start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
     if settings.catch_up not in ("skip", "burst"):
         raise ValueError("catch_up must be 'skip' or 'burst'")
+    start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
+    sched = Schedule(clock, period_ns, start, policy=settings.catch_up) if not lock else None
     while not emu.finished:
-        k = emu.k
-        deadline = start + k * period_ns
-        if not lock:
-            behind = (clock.now_ns() - deadline) // period_ns
-            if behind >= 1:  # overrun: more than a whole period late for this sample
-                emu.counters.add("overruns")
-                if settings.catch_up == "skip":
-                    for _ in range(min(behind, emu.n - emu.k)):
-                        emu.deadline_ns[emu.k] = start + emu.k * period_ns
-                        emu.skip_sample()
-                    continue
-            clock.sleep_until_ns(deadline)
+        if sched is not None:
+            k, _ = sched.wait_next()  # absolute deadline; an overrun may skip samples
+            while emu.k < k and not emu.finished:
+                emu.deadline_ns[emu.k] = sched.deadline_ns(emu.k)
+                emu.skip_sample()
+            if emu.finished:
+                break
+            deadline = sched.deadline_ns(k)
         else:
+            k = emu.k
             deadline = clock.now_ns()
         emu.deadline_ns[k] = deadline
         t_tx = clock.now_ns()
@@ -338,6 +336,8 @@ def run_plant(
                 emu.on_frame(got, 0.0)
         if on_sample is not None:
             on_sample(k)
+    if sched is not None:
+        emu.counters.counts["overruns"] = sched.overruns
 
 
 def _wait_lockstep(

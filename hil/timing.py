@@ -45,27 +45,39 @@ def timing_section(
     pres: dict[str, Any],
     scenario: Scenario,
 ) -> dict[str, Any]:
+    """Per-cycle timing from both records, aligned by sample.
+
+    period_error: |interval between consecutive sensor frames - period| (skipped samples excluded)
+    lateness: sensor frame send time - its absolute deadline
+    latency: sensor frame sent (emulator) -> command sent (controller): sensor-to-command
+    round_trip: sensor frame sent -> command received, both at the emulator
+    """
     n = len(plant["t_s"])
     period_ns = 1e9 / scenario.rate_hz
     tx = plant["sensor_tx_ns"].astype(float)
+    tx[tx == 0] = np.nan  # skipped samples were never sent
     rx = plant["cmd_rx_ns"].astype(float)
     answered = plant["answered"].astype(bool)
-    latency = np.where(answered & (rx > 0), rx - tx, np.nan)
+    round_trip = np.where(answered & (rx > 0), rx - tx, np.nan)
     k = ctrl["k"].astype(int)
     ok = (k >= 0) & (k < n)
     ctrl_rx = np.full(n, np.nan)
     ctrl_tx = np.full(n, np.nan)
     ctrl_rx[k[ok]] = ctrl["rx_ns"][ok]
     ctrl_tx[k[ok]] = np.where(ctrl["tx_ns"][ok] > 0, ctrl["tx_ns"][ok], np.nan)
+    deadline = plant["deadline_ns"].astype(float) if "deadline_ns" in plant else np.full(n, np.nan)
+    counters = pres.get("counters", {})
     return {
         "samples": n,
         "rate_hz": scenario.rate_hz,
         "missed_samples": int(np.count_nonzero(~answered)),
-        "late_commands": int(pres.get("counters", {}).get("late_commands", 0)),
-        "period_error_us": stats_us(np.abs(np.diff(tx) - period_ns))
-        if n > 1
-        else stats_us(np.array([])),
-        "latency_us": stats_us(latency),
+        "late_commands": int(counters.get("late_commands", 0)),
+        "skipped_samples": int(counters.get("skipped_samples", 0)),
+        "overruns": int(counters.get("overruns", 0)),
+        "period_error_us": stats_us(np.abs(np.diff(tx) - period_ns)),
+        "lateness_us": stats_us(tx - deadline),
+        "latency_us": stats_us(ctrl_tx - tx),
+        "round_trip_us": stats_us(round_trip),
         "sensor_to_controller_us": stats_us(ctrl_rx - tx),
         "controller_to_plant_us": stats_us(rx - ctrl_tx),
         "controller_compute_us": stats_us(ctrl["controller_compute_ns"]),
@@ -102,12 +114,12 @@ def format_bus(summary: dict[str, Any]) -> str:
     lines = []
     for name, c in summary["controllers"].items():
         b, t = c.get("bus", {}), c.get("timing", {})
-        lat = t.get("latency_us", {})
+        lat = t.get("round_trip_us", {})
         lines.append(
             f"{name:<8} bus {b.get('interface')}:{b.get('channel')} frames {b.get('frames')} "
             f"load {b.get('load_pct', 0):.1f} % of {b.get('bitrate', 0) / 1e6:g} Mbit/s, "
             f"E2E errors {b.get('e2e_errors')}, samples {t.get('samples')}, missed "
-            f"{t.get('missed_samples')}, late {t.get('late_commands')}, latency p50/p99 "
+            f"{t.get('missed_samples')}, late {t.get('late_commands')}, round trip p50/p99 "
             f"{_f(lat.get('p50'))}/{_f(lat.get('p99'))} us; log {b.get('log')}"
         )
     return "\n".join(lines)

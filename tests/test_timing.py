@@ -1,0 +1,193 @@
+"""Scheduling and timing accounting on a fake clock: never waits for real time."""
+
+import numpy as np
+import pytest
+
+from hil.clock import FakeClock, Schedule
+from hil.codec import Codec, Frame, load_profile
+from hil.io import BusPort
+from hil.plant_node import PlantEmulator, PlantRunSettings, run_plant
+from hil.sim import Scenario
+from hil.timing import timing_section
+from tests.fakelink import FakeLink
+
+PERIOD = 1_000_000  # 1 ms in ns
+
+
+def test_deadlines_stay_absolute_without_drift_over_a_million_periods() -> None:
+    clock = FakeClock(t_ns=123)
+    sched = Schedule(clock, PERIOD, start_ns=1_000)
+    for _ in range(1_000_000):
+        k, late = sched.wait_next()
+    assert k == 999_999 and late == 0
+    assert clock.now_ns() == 1_000 + 999_999 * PERIOD  # exactly on the grid, no accumulated error
+    assert sched.overruns == 0
+
+
+def test_period_that_is_not_a_whole_number_of_ns_does_not_drift() -> None:
+    clock = FakeClock()
+    period = 333_333  # 3 kHz, truncated
+    sched = Schedule(clock, period, start_ns=0)
+    for _ in range(1_000_000):
+        sched.wait_next()
+    assert clock.now_ns() == 999_999 * period
+
+
+def test_overrun_is_counted_and_skip_policy_recovers_on_the_grid() -> None:
+    clock = FakeClock()
+    sched = Schedule(clock, PERIOD, start_ns=0, policy="skip")
+    for _ in range(10):
+        sched.wait_next()
+    assert clock.now_ns() == 9 * PERIOD
+    clock.advance_ns(3_500_000)  # stalled after sample 9: now 12.5 ms, deadline 10 was due
+    k, late = sched.wait_next()
+    assert sched.overruns == 1
+    assert sched.skipped == 2 and k == 12  # samples 10 and 11 dropped, 12 served late
+    assert late == 500_000
+    k, late = sched.wait_next()
+    assert (k, late) == (13, 0)  # back on the original grid
+    assert clock.now_ns() == 13 * PERIOD
+
+
+def test_burst_policy_serves_every_missed_deadline() -> None:
+    clock = FakeClock()
+    sched = Schedule(clock, PERIOD, start_ns=0, policy="burst")
+    sched.wait_next()
+    clock.advance_ns(3_200_000)
+    served = [sched.wait_next()[0] for _ in range(4)]
+    assert served == [1, 2, 3, 4]
+    assert sched.overruns == 1
+    assert sched.wait_next() == (5, 0)
+
+
+def test_sleep_jitter_shows_as_lateness_not_drift() -> None:
+    clock = FakeClock(lag_ns=7_000)  # every wake-up 7 us late
+    sched = Schedule(clock, PERIOD, start_ns=0)
+    lates = [sched.wait_next()[1] for _ in range(1000)]
+    assert set(lates[1:]) == {7_000}
+    assert clock.now_ns() == 999 * PERIOD + 7_000
+
+
+def _realtime(delay_ns, duration_s=0.05, **kw):  # type: ignore[no-untyped-def]
+    clock = FakeClock(t_ns=5_000_000)  # a monotonic clock is never at 0 (0 marks "not sent")
+    sc = Scenario(duration_s=duration_s)
+    link = FakeLink(clock, sc.period_s, delay_ns)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    run_plant(
+        emu,
+        link.send,
+        link.recv,
+        PlantRunSettings(mode="realtime", start_delay_s=0.0, **kw),
+        clock=clock,
+    )
+    return emu, link
+
+
+def test_known_delay_is_reported_exactly_and_nothing_is_missed() -> None:
+    emu, link = _realtime(lambda k: 300_000)
+    a = emu.arrays()
+    n = len(a["t_s"])
+    assert n == 50 and emu.result()["missed_samples"] == 0
+    rtt = a["cmd_rx_ns"] - a["sensor_tx_ns"]
+    assert set(rtt.tolist()) == {300_000}
+    assert np.allclose(a["switch_s"], 300e-6)  # in force at the sub-step boundary it arrived on
+    t = timing_section(a, link.node.arrays(), emu.result(), emu.scenario)
+    assert t["round_trip_us"]["p50"] == pytest.approx(300.0)
+    assert t["round_trip_us"]["max"] == pytest.approx(300.0)
+    assert t["period_error_us"]["max"] == pytest.approx(0.0)
+    assert t["missed_samples"] == 0 and t["late_commands"] == 0
+
+
+def test_delay_between_substeps_switches_at_the_next_boundary() -> None:
+    emu, _ = _realtime(lambda k: 310_000)  # 50 us sub-steps: arrives inside the 7th
+    assert np.allclose(emu.arrays()["switch_s"], 350e-6)
+
+
+def test_every_tenth_answer_late_is_counted_as_missed_and_late() -> None:
+    emu, link = _realtime(lambda k: 1_400_000 if k % 10 == 5 else 200_000, duration_s=0.1)
+    a = emu.arrays()
+    t = timing_section(a, link.node.arrays(), emu.result(), emu.scenario)
+    assert t["missed_samples"] == 10  # samples 5, 15, ..., 95
+    assert t["late_commands"] == 10
+    missed = np.flatnonzero(~a["answered"])
+    assert missed.tolist() == list(range(5, 100, 10))
+    assert t["round_trip_us"]["count"] == 90  # only answered samples have a round trip
+
+
+def test_answers_slower_than_a_period_miss_every_sample() -> None:
+    emu, link = _realtime(lambda k: 1_500_000)
+    t = timing_section(emu.arrays(), link.node.arrays(), emu.result(), emu.scenario)
+    assert t["missed_samples"] == 50
+    assert t["late_commands"] >= 48  # each arrives during the next interval and is used there
+
+
+class _FakeBus:
+    """The minimum of a python-can bus: frames appear when the fake clock says so."""
+
+    def __init__(self, clock: FakeClock) -> None:
+        self.clock = clock
+        self.incoming: list[tuple[int, Frame]] = []
+        self.sent: list[Frame] = []
+
+    def send(self, msg) -> None:  # type: ignore[no-untyped-def]
+        self.sent.append(msg)
+
+    def recv(self, timeout=None):  # type: ignore[no-untyped-def]
+        import can
+
+        now = self.clock.now_ns()
+        limit = now + int((timeout or 0.0) * 1e9)
+        if self.incoming and self.incoming[0][0] <= limit:
+            due, f = self.incoming.pop(0)
+            self.clock.t_ns = max(now, due)
+            return can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+        self.clock.t_ns = limit
+        return None
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_wire_time_model_adds_transmission_and_arbitration_wait() -> None:
+    from hil.canbits import frame_bits
+
+    clock = FakeClock(t_ns=0)
+    bus = _FakeBus(clock)
+    port = BusPort(
+        bus,
+        wire_bitrate=1_000_000,
+        now_ns=clock.now_ns,  # type: ignore[arg-type]
+        wait_until_ns=clock.sleep_until_ns,
+    )
+    a = Frame(0x100, bytes(range(8)))
+    b = Frame(0x110, bytes([0xFF] * 8))
+    bus.incoming = [(100_000, a), (150_000, b)]  # b arrives while a is still on the wire
+    got_a = port.recv(1.0)
+    t_a = clock.now_ns()
+    got_b = port.recv(1.0)
+    t_b = clock.now_ns()
+    bits_a, bits_b = frame_bits(0x100, a.data), frame_bits(0x110, b.data)
+    assert (got_a, got_b) == (a, b)
+    assert t_a == 100_000 + bits_a * 1000  # 1 bit = 1 us at 1 Mbit/s
+    assert t_b == t_a + bits_b * 1000  # waited behind a, then its own transmission
+    assert port.wire_wait_ns == (t_a - 100_000) + (t_b - 150_000)
+
+
+def test_wire_time_counts_own_frames_on_the_wire() -> None:
+    from hil.canbits import frame_bits
+
+    clock = FakeClock(t_ns=0)
+    bus = _FakeBus(clock)
+    port = BusPort(
+        bus,
+        wire_bitrate=500_000,
+        now_ns=clock.now_ns,  # type: ignore[arg-type]
+        wait_until_ns=clock.sleep_until_ns,
+    )
+    own = Frame(0x300, bytes(8))
+    port.send(own)  # occupies the wire from t = 0
+    incoming = Frame(0x110, bytes(8))
+    bus.incoming = [(10_000, incoming)]
+    assert port.recv(1.0) == incoming
+    expected = (frame_bits(0x300, own.data) + frame_bits(0x110, incoming.data)) * 2000
+    assert clock.now_ns() == expected
