@@ -116,10 +116,10 @@ class CompiledSignal:
     si_per_unit: float
     shift: int  # into the little-endian (Intel) or big-endian (Motorola) integer of the frame
     values: Mapping[int, int] = field(default_factory=dict)  # logical -> raw (e.g. mode words)
+    mask: int = 0  # (1 << length) - 1, set in __post_init__
 
-    @property
-    def mask(self) -> int:
-        return (1 << self.length) - 1
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mask", (1 << self.length) - 1)
 
     def to_raw(self, value_si: float, message: str) -> int:
         if self.values:

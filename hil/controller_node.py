@@ -21,7 +21,6 @@ from hil.e2e import E2EStatus
 from hil.errors import DecodeError, EncodeError
 from hil.frames import GroupAssembler, Mode, ValveCommand, encode_command, position_from_fields
 from hil.plant_node import Counters
-from hil.sim import ESTIMATE_KEYS
 from plant_emulator.errors import InvalidInput
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
@@ -51,26 +50,9 @@ class ControllerNode:
         self.k = -1  # unwrapped index of the last answered sample
         self._last_frames: list[Frame] = []
         self.state = "INIT"
-        cap = samples if samples is not None else 1 << 16
-        self._cap = cap
-        self.rec_k = np.full(cap, -1, dtype=np.int64)
-        self.rec = {
-            name: np.full(cap, np.nan)
-            for name in (
-                "y_meas_m",
-                "yd_m",
-                "u1_v",
-                "u2_v",
-                "x1_hat_m",
-                "x2_hat_mps",
-                "x3_hat_mps2",
-                "x4_hat_mps3",
-                "d1_hat_mps2",
-            )
-        }
-        self.rx_ns = np.zeros(cap, dtype=np.int64)
-        self.tx_ns = np.zeros(cap, dtype=np.int64)
-        self.compute_ns = np.zeros(cap, dtype=np.int64)
+        # one tuple per answered sample, turned into arrays by arrays(): cheap in the loop
+        self._log: list[tuple[float, ...]] = []
+        self._tx: dict[int, int] = {}
         self.answered = 0
 
     @property
@@ -134,22 +116,27 @@ class ControllerNode:
         self.last_sample, self.k = sample, k
         self._last_frames = frames
         self.answered += 1
-        i = k % self._cap
-        self.rec_k[i] = k
-        self.rx_ns[i] = t_rx_ns
-        self.compute_ns[i] = compute
-        r = self.rec
-        r["y_meas_m"][i] = y
-        r["yd_m"][i] = self.controller.trajectory.reference(t)[0]
-        r["u1_v"][i] = u1
-        r["u2_v"][i] = u2
-        est = self.controller.estimates()
-        for col, key in ESTIMATE_KEYS.items():
-            r[col][i] = est.get(key, math.nan)
+        z = self.controller.estimates()
+        self._log.append(
+            (
+                k,
+                t_rx_ns,
+                compute,
+                y,
+                self.controller.trajectory.reference(t)[0],
+                u1,
+                u2,
+                z.get("x1_m", math.nan),
+                z.get("x2_mps", math.nan),
+                z.get("x3_mps2", math.nan),
+                z.get("x4_mps3", math.nan),
+                z.get("d1_mps2", math.nan),
+            )
+        )
         return frames, self._status(k, sample)
 
     def mark_sent(self, k: int, t_ns: int) -> None:
-        self.tx_ns[k % self._cap] = t_ns
+        self._tx[k] = t_ns
 
     def _status(self, k: int, sample: int) -> list[Frame]:
         if self.status_every == 0 or k % self.status_every:
@@ -181,14 +168,27 @@ class ControllerNode:
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        valid = self.rec_k >= 0
-        order = np.argsort(self.rec_k[valid])
-        out = {"k": self.rec_k[valid][order]}
-        for name, col in self.rec.items():
-            out[name] = col[valid][order]
-        out["rx_ns"] = self.rx_ns[valid][order]
-        out["tx_ns"] = self.tx_ns[valid][order]
-        out["controller_compute_ns"] = self.compute_ns[valid][order]
+        names = (
+            "k",
+            "rx_ns",
+            "controller_compute_ns",
+            "y_meas_m",
+            "yd_m",
+            "u1_v",
+            "u2_v",
+            "x1_hat_m",
+            "x2_hat_mps",
+            "x3_hat_mps2",
+            "x4_hat_mps3",
+            "d1_hat_mps2",
+        )
+        table = np.array(self._log, dtype=float).reshape(-1, len(names))
+        order = np.argsort(table[:, 0], kind="stable")
+        table = table[order]
+        out = {name: table[:, i] for i, name in enumerate(names)}
+        for name in ("k", "rx_ns", "controller_compute_ns"):
+            out[name] = table[:, names.index(name)].astype(np.int64)
+        out["tx_ns"] = np.array([self._tx.get(int(k), 0) for k in out["k"]], dtype=np.int64)
         return out
 
 

@@ -16,10 +16,13 @@ from plant_emulator.errors import ParameterError
 from plant_emulator.model import Input, PlantModel, State
 from plant_emulator.params import PlantParams
 
-#: Default integrator step. The stiffest mode is the orifice's laminar band
-#: (up to ~4.8e4 1/s at full opening, dp_t = 0.25 bar, smallest chamber); RK4 is stable up to
-#: ~5.8e-5 s there, and halving 5e-5 s changes results by far less than 1 % (tests/test_convergence.py).
-DEFAULT_MAX_STEP_S = 5.0e-5
+#: Default integrator step: 1e-4 s, ten RK4 sub-steps per 1 ms sample. On the paper's scenario
+#: halving it changes max |e|, RMS e and every energy by less than 1e-4 % (tests/test_convergence.py
+#: asserts < 1 % together with a halved orifice band). The stiffest mode is the orifice's laminar
+#: band at full opening with a near-zero pressure drop in the smallest chamber (up to ~4.8e4 1/s,
+#: RK4 limit ~5.8e-5 s): it is reached only against an end stop at full opening, where RK4 stays
+#: bounded but the low-pressure chamber is resolved coarsely; use --max-step-s 5e-5 to study that.
+DEFAULT_MAX_STEP_S = 1.0e-4
 
 
 @dataclass(frozen=True)

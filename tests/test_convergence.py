@@ -37,4 +37,4 @@ def test_halving_step_and_band_changes_results_below_one_percent(name: str) -> N
 
 def test_defaults_are_what_the_test_checks() -> None:
     assert PlantParams().orifice_transition_pa == 2.5e4
-    assert IntegratorSettings().max_step_s == 5e-5
+    assert IntegratorSettings().max_step_s == 1e-4

@@ -1,5 +1,7 @@
 """Scheduling and timing accounting on a fake clock: never waits for real time."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -99,8 +101,10 @@ def test_known_delay_is_reported_exactly_and_nothing_is_missed() -> None:
 
 
 def test_delay_between_substeps_switches_at_the_next_boundary() -> None:
-    emu, _ = _realtime(lambda k: 310_000)  # 50 us sub-steps: arrives inside the 7th
-    assert np.allclose(emu.arrays()["switch_s"], 350e-6)
+    emu, _ = _realtime(lambda k: 310_000)  # arrives inside a sub-step
+    h = emu.h
+    assert 310e-6 % h > 0  # (the default sub-step does not divide 310 us)
+    assert np.allclose(emu.arrays()["switch_s"], math.ceil(310e-6 / h) * h)
 
 
 def test_every_tenth_answer_late_is_counted_as_missed_and_late() -> None:
