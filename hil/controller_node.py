@@ -53,44 +53,49 @@ class ControllerNode:
         # one tuple per answered sample, turned into arrays by arrays(): cheap in the loop
         self._log: list[tuple[float, ...]] = []
         self._tx: dict[int, int] = {}
+        self._post: tuple[int, int, int, int, float, float, float, float] | None = None
         self.answered = 0
 
     @property
     def done(self) -> bool:
         return self.samples is not None and self.k >= self.samples - 1
 
-    def on_frame(self, frame: Frame, t_rx_ns: int) -> tuple[list[Frame], list[Frame]]:
-        """A received frame -> (command frames to send now, status frames to send after)."""
+    def on_frame(self, frame: Frame, t_rx_ns: int) -> list[Frame]:
+        """A received frame -> the command frames to send now (maybe none).
+
+        Send them, then call :meth:`after_send` for the bookkeeping and the status frames."""
+        if self._post is not None:  # the caller did not call after_send: do it now
+            self.after_send()
         try:
             part = self.codec.decode(*frame)
         except DecodeError as exc:
             self.counters.add(f"rejected_{exc.reason}")
-            return [], []
+            return []
         if part.message not in self._position_names:
-            return [], []  # telemetry of the rig: not an input of the controller
+            return []  # telemetry of the rig: not an input of the controller
         status = self.supervisor.check(part.message, part.alive)
         self.counters.add(f"e2e_{status.name.lower()}")
         if status == E2EStatus.REPEATED:
-            return [], []
+            return []
         fields = self._assembler.add(part)
         if fields is None or part.sample is None:
-            return [], []
+            return []
         try:
             pos = position_from_fields(part.sample, fields)
         except DecodeError as exc:
             self.counters.add(f"rejected_{exc.reason}")
-            return [], []
+            return []
         if pos.sensor_status != 0:
             self.counters.add("rejected_sensor_fault")
-            return [], []
+            return []
         if self.last_sample is not None:
             d = sample_delta(pos.sample, self.last_sample)
             if d == 0:  # the emulator repeated a sample we answered: answer it again
                 self.counters.add("repeated_samples")
-                return list(self._last_frames), []
+                return list(self._last_frames)
             if d < 0:
                 self.counters.add("stale_samples")
-                return [], []
+                return []
             if d > 1:
                 self.counters.add("skipped_samples", d - 1)
             k = self.k + d
@@ -98,9 +103,7 @@ class ControllerNode:
             k = pos.sample
         return self._answer(k, pos.sample, pos.position_m, t_rx_ns)
 
-    def _answer(
-        self, k: int, sample: int, y: float, t_rx_ns: int
-    ) -> tuple[list[Frame], list[Frame]]:
+    def _answer(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:
         start = time.perf_counter_ns()
         t = k * self.period_s
         try:
@@ -116,6 +119,20 @@ class ControllerNode:
         self.last_sample, self.k = sample, k
         self._last_frames = frames
         self.answered += 1
+        # bookkeeping waits until the command is on its way (after_send)
+        self._post = (k, sample, t_rx_ns, compute, y, t, u1, u2)
+        return frames
+
+    def after_send(self, t_tx_ns: int = 0) -> list[Frame]:
+        """Record the sample just answered and return its status frames (decimated).
+
+        Called once the command frames are sent, so none of this delays the answer.
+        """
+        post, self._post = self._post, None
+        if post is None:
+            return []
+        k, sample, t_rx_ns, compute, y, t, u1, u2 = post
+        self._tx[k] = t_tx_ns
         z = self.controller.estimates()
         self._log.append(
             (
@@ -133,10 +150,7 @@ class ControllerNode:
                 z.get("d1_mps2", math.nan),
             )
         )
-        return frames, self._status(k, sample)
-
-    def mark_sent(self, k: int, t_ns: int) -> None:
-        self._tx[k] = t_ns
+        return self._status(k, sample)
 
     def _status(self, k: int, sample: int) -> list[Frame]:
         if self.status_every == 0 or k % self.status_every:
@@ -168,6 +182,7 @@ class ControllerNode:
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
+        self.after_send()
         names = (
             "k",
             "rx_ns",
@@ -220,13 +235,12 @@ def run_controller(
             if (t - last_rx) / 1e9 > limit:
                 return "idle"
             continue
-        commands, status = node.on_frame(f, t)
+        commands = node.on_frame(f, t)
         if commands:
             last_rx = t
             for c in commands:
                 send(c)
-            node.mark_sent(node.k, now_ns())
-            for s in status:
+            for s in node.after_send(now_ns()):
                 send(s)
             if node.done:
                 return "done"

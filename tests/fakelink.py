@@ -38,9 +38,9 @@ class FakeLink:
             return  # telemetry: nobody listens here
         self.sent_positions += 1
         now = self.clock.now_ns()
-        commands, _ = self.node.on_frame(frame, now)
+        commands = self.node.on_frame(frame, now)
         d = self.delay_ns(self.node.k)
-        self.node.mark_sent(self.node.k, now + d)
+        self.node.after_send(now + d)
         for c in commands:
             self._seq += 1
             heapq.heappush(self._queue, (now + d, self._seq, c))

@@ -99,16 +99,16 @@ def test_controller_node_answers_each_sample_once_and_repeats_on_resend() -> Non
     ctrl = make_controller("ofdc", ControllerConfig(), Sine(), 1e-3)
     node = ControllerNode(ctrl, Codec(load_profile("default")), 1e-3)
     (f0,) = encode_position(sensor, PositionSample(0, 0.0))
-    cmds, _ = node.on_frame(f0, 0)
+    cmds = node.on_frame(f0, 0)
     assert len(cmds) == 1
     (f0_again,) = encode_position(sensor, PositionSample(0, 0.0))  # a retransmission
-    again, _ = node.on_frame(f0_again, 1)
+    again = node.on_frame(f0_again, 1)
     assert again == cmds and node.counters.get("repeated_samples") == 1
     assert node.answered == 1
     (f3,) = encode_position(sensor, PositionSample(3, 0.0005))
     node.on_frame(f3, 2)
     assert node.k == 3 and node.counters.get("skipped_samples") == 2
     bad = Frame(f3.arbitration_id, bytes([f3.data[0] ^ 1, *f3.data[1:]]))
-    assert node.on_frame(bad, 3) == ([], [])
+    assert node.on_frame(bad, 3) == []
     assert node.counters.get("rejected_wrong_crc") == 1
     assert math.isfinite(node.controller.u1_v)
