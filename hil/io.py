@@ -58,14 +58,14 @@ class BusPort:
         self.wire_wait_ns = 0  # total delay the model added
         self.counters = Counters()
         self.channel_name = channel_name
-        self._record: list[tuple[float, Frame, bool]] | None = [] if record else None
-        self._epoch_offset = time.time() - time.monotonic()
+        self._record_log = record
+        # every frame seen, for the log and the exact bit count (computed after the run: counting
+        # stuff bits costs ~25 us a frame in Python, too much for the loop)
+        self._record: list[tuple[int, Frame, bool]] = []
+        self._epoch_offset = time.time() - time.monotonic_ns() / 1e9
         self._send_errors_in_row = 0
-        self.bits_tx = 0
-        self.bits_rx = 0
         self.frames_tx = 0
         self.frames_rx = 0
-        self.frames_by_id: dict[int, int] = {}
         # udp_multicast loops a sender's datagrams back to it; a real bus does not. Frames equal
         # to one we sent recently are that echo: dropped and counted, not seen twice.
         self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=64)
@@ -88,10 +88,7 @@ class BusPort:
             self._wire_free_ns = start + self._wire_ns(frame)
         self._recent_tx.append((frame.arbitration_id, frame.data))
         self.frames_tx += 1
-        self.bits_tx += frame_bits(frame.arbitration_id, frame.data, frame.is_extended_id)
-        self.frames_by_id[frame.arbitration_id] = self.frames_by_id.get(frame.arbitration_id, 0) + 1
-        if self._record is not None:
-            self._record.append((time.monotonic() + self._epoch_offset, frame, False))
+        self._record.append((time.monotonic_ns(), frame, False))
 
     def _wire_ns(self, frame: Frame) -> int:
         assert self.wire_bitrate
@@ -147,22 +144,19 @@ class BusPort:
             self.counters.add("own_echo")
             return None
         self.frames_rx += 1
-        if len(frame.data) <= 8:
-            self.bits_rx += frame_bits(frame.arbitration_id, frame.data, frame.is_extended_id)
-        self.frames_by_id[frame.arbitration_id] = self.frames_by_id.get(frame.arbitration_id, 0) + 1
-        if self._record is not None:
-            self._record.append((time.monotonic() + self._epoch_offset, frame, True))
+        self._record.append((time.monotonic_ns(), frame, True))
         return frame
 
     def write_log(self, path: Path) -> int:
         """Write the record with python-can's writer for the file's extension; returns frames."""
-        if self._record is None:
+        if not self._record_log:
             return 0
+        offset = self._epoch_offset
         with can.Logger(str(path)) as writer:  # .log -> candump format, .blf, .asc, .csv ...
             for ts, frame, is_rx in self._record:
                 writer.on_message_received(
                     can.Message(
-                        timestamp=ts,
+                        timestamp=ts / 1e9 + offset,
                         arbitration_id=frame.arbitration_id,
                         data=frame.data,
                         is_extended_id=frame.is_extended_id,
@@ -173,12 +167,17 @@ class BusPort:
         return len(self._record)
 
     def stats(self) -> dict[str, Any]:
+        bits = {False: 0, True: 0}
+        by_id: dict[int, int] = {}
+        for _, f, is_rx in self._record:
+            bits[is_rx] += frame_bits(f.arbitration_id, f.data, f.is_extended_id)
+            by_id[f.arbitration_id] = by_id.get(f.arbitration_id, 0) + 1
         return {
             "frames_tx": self.frames_tx,
             "frames_rx": self.frames_rx,
-            "bits_tx": self.bits_tx,
-            "bits_rx": self.bits_rx,
-            "frames_by_id": {f"0x{k:X}": v for k, v in sorted(self.frames_by_id.items())},
+            "bits_tx": bits[False],
+            "bits_rx": bits[True],
+            "frames_by_id": {f"0x{k:X}": v for k, v in sorted(by_id.items())},
             "counters": dict(self.counters.counts),
             "wire_model_bitrate": self.wire_bitrate,
             "wire_wait_ns": self.wire_wait_ns,
