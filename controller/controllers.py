@@ -133,6 +133,12 @@ class Controller(ABC):
         """Observer estimates for status frames and plots (empty without an observer)."""
         return {}
 
+    def coast(self, position_m: float, missing: int) -> None:
+        """``missing`` samples were lost before the one about to be stepped (``position_m``):
+        carry the controller's state across the gap with the command it last gave.
+        Default: nothing to carry."""
+        return None
+
 
 class Pid(Controller):
     """PID on e = yd - y (m -> V), conditional integration as anti-windup, fixed supply."""
@@ -148,6 +154,11 @@ class Pid(Controller):
         super().__init__(config, trajectory, period_s)
         self._integral = 0.0
         self._e_prev = 0.0
+
+    def coast(self, position_m: float, missing: int) -> None:
+        """The error integral covers the lost samples too (error held at its last value)."""
+        if self._started and missing > 0:
+            self._integral += self._e_prev * self.period_s * missing
 
     def step(self, t_s: float, position_m: float) -> tuple[float, float]:
         self._check(t_s, position_m)
@@ -171,6 +182,19 @@ class Pid(Controller):
 
 class _ObserverBased(Controller):
     """Shared plumbing of the ESO-based controllers."""
+
+    def coast(self, position_m: float, missing: int) -> None:
+        """Propagate the observer across the lost samples, the position interpolated linearly
+        (the observer's own first-order hold) and the last command held, so that the next step's
+        update covers one period again."""
+        if not self._started or missing <= 0 or not math.isfinite(position_m):
+            return
+        y0 = self.observer._y_prev
+        total = missing + 1
+        for i in range(1, total):
+            self.observer.update(
+                y0 + (position_m - y0) * i / total, self.u1_v, self.supply_pressure_pa
+            )
 
     use_ndo = False
 

@@ -164,7 +164,14 @@ class ExtendedStateObserver:
         if self.n == 5:
             z0, z1, z2, z3, z4 = z
             self.z = [
-                r[0] * z0 + r[1] * z1 + r[2] * z2 + r[3] * z3 + r[4] * z4 + a * y0 + b * dy + c * f_held
+                r[0] * z0
+                + r[1] * z1
+                + r[2] * z2
+                + r[3] * z3
+                + r[4] * z4
+                + a * y0
+                + b * dy
+                + c * f_held
                 for r, a, b, c in self._rows
             ]
         else:

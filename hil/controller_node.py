@@ -98,6 +98,7 @@ class ControllerNode:
                 return []
             if d > 1:
                 self.counters.add("skipped_samples", d - 1)
+                self.controller.coast(pos.position_m, d - 1)
             k = self.k + d
         else:
             k = pos.sample

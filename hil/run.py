@@ -479,10 +479,18 @@ def run_one(
         args.profile,
         "--discretisation",
         args.discretisation,
+        "--rt-priority",
+        str(args.rt_priority),
+        "--gc",
+        args.gc,
         *bus_cfg.as_args(),
     ]
     if args.no_load_estimate:
         common.append("--no-load-estimate")
+    if args.mlock:
+        common.append("--mlock")
+    if args.wire_time:
+        common.append("--wire-time")
     ctrl_cmd = [
         *_python_args(),
         "controller",
@@ -494,6 +502,8 @@ def run_one(
         "5",
         *common,
     ]
+    if args.controller_cpus:
+        ctrl_cmd += ["--cpus", args.controller_cpus]
     plant_cmd = [
         *_python_args(),
         "plant",

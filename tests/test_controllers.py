@@ -126,3 +126,23 @@ def test_ofdesc_commands_less_pressure_than_ofdc() -> None:
     _, u2_var = ofdesc.step(0.0, 0.0)
     assert u2_fixed * MODEL.prv_gain_pa_per_v == pytest.approx(50e5)
     assert u2_var < u2_fixed
+
+
+@pytest.mark.parametrize("name", ["ofdc", "smc"])
+def test_coasting_over_lost_samples_matches_the_observer_at_the_lower_rate(name: str) -> None:
+    """Losing every other sample and coasting equals, for the observer, a linear position
+    between the samples that arrived: the estimate stays close to the fully sampled one."""
+    traj = Sine()
+    full = make_controller(name, ControllerConfig(), traj, 1e-3)
+    lossy = make_controller(name, ControllerConfig(), traj, 1e-3)
+    for k in range(401):  # ends on an even sample, which both saw
+        t = k * 1e-3
+        y = traj.reference(t)[0]
+        full.step(t, y)
+        if k % 2 == 0 or k < 200:
+            if k >= 200:
+                lossy.coast(y, 1)
+            lossy.step(t, y)
+    a, b = full.estimates(), lossy.estimates()
+    assert b["x2_mps"] == pytest.approx(a["x2_mps"], rel=0.02, abs=1e-3)
+    assert b["x1_m"] == pytest.approx(a["x1_m"], abs=1e-5)
