@@ -4,6 +4,7 @@ Sub-commands:
   run         the closed loop over CAN: emulator + controller processes on one bus (main job)
   sim         offline closed loop (no CAN): the paper's comparison, table, plots, summary.json
   sweep       tracking error versus controller rate, and the observer's spectral radii
+  jitter      timing benchmark of the real-time loop (timing.json, histograms)
   plant       the plant emulator process alone (the rig's stand-in, time master)
   controller  the controller process alone (point it at an emulator or a real rig)
 """
@@ -258,6 +259,21 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_options(p)
     run_mod.add_run_options(p)
     p.set_defaults(func=run_mod.cmd_run)
+
+    from hil import jitter as jitter_mod
+
+    p = sub.add_parser(
+        "jitter",
+        help="timing benchmark: real-time closed loop, percentiles, timing.json and plots",
+        description="Run emulator and controller in real time (as hil run does) and report the "
+        "sample period error, latencies, compute times, missed and late samples and the bus "
+        "load, with the wire-time model off and on. Writes timing.json, timing.png and "
+        "timing_timeline.png.",
+    )
+    add_scenario_options(p, many_controllers=False)
+    run_mod.add_run_options(p)
+    jitter_mod.add_jitter_options(p)
+    p.set_defaults(func=jitter_mod.cmd_jitter, duration_s=60.0, out="out/jitter")
 
     p = sub.add_parser(
         "plant",

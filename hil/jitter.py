@@ -1,0 +1,181 @@
+"""``hil jitter``: the timing benchmark of the closed loop over a bus.
+
+Runs emulator and controller in real time (the same processes as ``hil run``) for a chosen
+duration and rate, with the wire-time model off, on, or both, and reports per-cycle timing as
+percentiles, counts of missed and late samples, the bus load, and the conditions of the
+measurement (interface, rate, real-time settings granted or refused, machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.run import bus_config_from_args, load_run, run_one
+from hil.scenario_args import log, prepare_out, scenario_from_args
+from hil.timing import bus_section, timing_section
+
+FIGURES = (
+    ("period_error_us", "sample period error |dt - T|"),
+    ("lateness_us", "sensor frame lateness vs deadline"),
+    ("latency_us", "sensor -> command sent (controller)"),
+    ("round_trip_us", "sensor -> command received (emulator)"),
+    ("controller_compute_us", "controller compute"),
+    ("plant_compute_us", "emulator compute per sample"),
+)
+
+
+def add_jitter_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", default="ofdesc", help="algorithm in the loop (default ofdesc)")
+    p.add_argument(
+        "--wire-model",
+        choices=("off", "on", "both"),
+        default="both",
+        help="wire-time model: off, on, or both runs one after the other (default both)",
+    )
+
+
+def format_table(runs: dict[str, dict[str, Any]]) -> str:
+    lines = []
+    for label, t in runs.items():
+        lines.append(
+            f"{label}: {t['samples']} samples at {t['rate_hz']:g} Hz, missed {t['missed_samples']}, "
+            f"late {t['late_commands']}, skipped {t['skipped_samples']}, overruns {t['overruns']}, "
+            f"bus load {t['bus_load_pct']:.1f} %"
+        )
+        lines.append(f"  {'figure (us)':<40}{'p50':>9}{'p90':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
+        for key, text in FIGURES:
+            s = t[key]
+            cells = "".join(
+                f"{s[q]:>9.1f}" if s[q] is not None else f"{'-':>9}"
+                for q in ("p50", "p90", "p99", "p999", "max")
+            )
+            lines.append(f"  {text:<40}{cells}")
+    return "\n".join(lines)
+
+
+def plot(
+    runs: dict[str, dict[str, Any]], arrays: dict[str, dict[str, np.ndarray]], path: Path
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 2, figsize=(13, 11))
+    for (key, text), ax in zip(FIGURES, axes.ravel(), strict=True):
+        for label, arr in arrays.items():
+            v = arr[key]
+            v = v[np.isfinite(v)]
+            if v.size:
+                ax.hist(v, bins=120, histtype="step", log=True, label=label)
+        ax.set_title(text)
+        ax.set_xlabel("us")
+        ax.set_ylabel("samples")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    line = path.with_name(path.stem + "_timeline.png")
+    fig, axes = plt.subplots(len(arrays), 1, figsize=(13, 3.5 * len(arrays)), squeeze=False)
+    for ax, (label, arr) in zip(axes[:, 0], arrays.items(), strict=True):
+        k = np.arange(arr["round_trip_us"].size)
+        ax.plot(k, arr["round_trip_us"], ",", color="C0", label="round trip")
+        ax.plot(k, arr["lateness_us"], ",", color="C1", label="sensor lateness")
+        missed = np.flatnonzero(~arr["answered"])
+        ax.plot(
+            missed,
+            np.full(missed.size, 1e6 / runs[label]["rate_hz"]),
+            "rx",
+            ms=3,
+            label=f"missed ({missed.size})",
+        )
+        ax.axhline(1e6 / runs[label]["rate_hz"], color="k", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_ylabel("us")
+        ax.set_title(f"{label}: per-sample timing")
+        ax.legend(fontsize=8, markerscale=8)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("sample")
+    fig.tight_layout()
+    fig.savefig(line, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _per_sample(
+    plant: dict[str, np.ndarray], ctrl: dict[str, np.ndarray], rate_hz: float
+) -> dict[str, np.ndarray]:
+    n = len(plant["t_s"])
+    tx = plant["sensor_tx_ns"].astype(float)
+    tx[tx == 0] = np.nan
+    rx = plant["cmd_rx_ns"].astype(float)
+    ans = plant["answered"].astype(bool)
+    k = ctrl["k"].astype(int)
+    ok = (k >= 0) & (k < n)
+    ctx = np.full(n, np.nan)
+    ctx[k[ok]] = np.where(ctrl["tx_ns"][ok] > 0, ctrl["tx_ns"][ok], np.nan)
+    comp = np.full(n, np.nan)
+    comp[k[ok]] = ctrl["controller_compute_ns"][ok]
+    return {
+        "period_error_us": np.abs(np.diff(tx) - 1e9 / rate_hz) / 1e3,
+        "lateness_us": (tx - plant["deadline_ns"]) / 1e3,
+        "latency_us": (ctx - tx) / 1e3,
+        "round_trip_us": np.where(ans & (rx > 0), rx - tx, np.nan) / 1e3,
+        "controller_compute_us": comp / 1e3,
+        "plant_compute_us": plant["plant_compute_ns"] / 1e3,
+        "answered": ans,
+    }
+
+
+def cmd_jitter(args: argparse.Namespace) -> int:
+    from hil.bus import free_udp_port
+
+    args.mode = "realtime"
+    args.log_format = "log"
+    scenario, _ = scenario_from_args(args)
+    out = prepare_out(args.out)
+    bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.wire_model]
+    runs: dict[str, dict[str, Any]] = {}
+    arrays: dict[str, dict[str, np.ndarray]] = {}
+    for wire in modes:
+        label = "wire_time_on" if wire else "wire_time_off"
+        a = copy.copy(args)
+        a.wire_time = wire
+        log(
+            f"hil jitter: {args.controller.upper()} {scenario.rate_hz:g} Hz for {scenario.duration_s:g} s, "
+            f"wire-time model {'on' if wire else 'off'}, bus {bus_cfg.describe()}"
+        )
+        sub = run_one(args.controller, a, bus_cfg, scenario, out / label)
+        _, pres, cres, plant, ctrl = load_run(sub, args.controller, scenario)
+        t = timing_section(plant, ctrl, pres, scenario)
+        b = bus_section(bus_cfg, pres, cres, scenario)
+        t["bus_load_pct"] = b["load_pct"]
+        t["bus"] = b
+        t["settings"] = {
+            "interface": bus_cfg.interface,
+            "channel": bus_cfg.channel,
+            "bitrate": bus_cfg.bitrate,
+            "rate_hz": scenario.rate_hz,
+            "duration_s": scenario.duration_s,
+            "controller": args.controller,
+            "wire_time": wire,
+            "realtime_plant": pres.get("realtime"),
+            "realtime_controller": cres.get("realtime"),
+            "machine": pres.get("machine"),
+        }
+        runs[label] = t
+        arrays[label] = _per_sample(plant, ctrl, scenario.rate_hz)
+    doc = {**next(iter(runs.values())), "runs": runs}
+    (out / "timing.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    plot(runs, arrays, out / "timing.png")
+    print(format_table(runs))
+    log(f"wrote {out / 'timing.json'}, {out / 'timing.png'}, {out / 'timing_timeline.png'}")
+    return 0
