@@ -9,6 +9,7 @@ on the wall clock (``realtime``) or waiting for each answer (``lockstep``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -20,20 +21,47 @@ import numpy as np
 from controller.controllers import ControllerConfig
 from hil.clock import NS, Clock, MonotonicClock, Schedule
 from hil.codec import Codec, Frame, sample_delta
+from hil.e2e import E2EStatus
 from hil.errors import DecodeError, EncodeError, PeerTimeout
 from hil.frames import (
     GroupAssembler,
     Mode,
     PositionSample,
+    ValveCommand,
     ValveState,
     command_from_fields,
     encode_position,
 )
+from hil.plant_faults import PlantFaults
 from hil.sim import PlantRecorder, Scenario
+from hil.supervision import RateLimitedLog, StreamSupervisor, TrustPolicy
+from plant_emulator.errors import ParameterError
 from plant_emulator.integrator import rk4_step
 from plant_emulator.model import N_POWER, POWER_INDEX
+from plant_emulator.params import PlantParams
 
 MODES = ("realtime", "lockstep")
+
+
+@dataclass(frozen=True)
+class ValveSafety:
+    """The emulated valve electronics' supervision of the command stream (CiA 408 spirit).
+
+    * watchdog: no valid command for ``watchdog_samples`` samples -> FAULT: spool to its
+      fail-safe centre (u1 = 0) and the PRV to its minimum pressure.
+    * a command answering a sample more than ``max_command_age`` samples old is refused.
+    * FAULT is left only by an explicit re-arm: a valid HOLD or DISABLE command (the
+      acknowledgement), followed by valid commands until ``rearm_commands`` in a row arrived.
+    """
+
+    watchdog_samples: int = 10
+    max_command_age: int = 3
+    rearm_commands: int = 5
+    trust: TrustPolicy = field(default_factory=TrustPolicy)
+
+    def __post_init__(self) -> None:
+        if self.watchdog_samples < 1 or self.max_command_age < 0 or self.rearm_commands < 1:
+            raise ParameterError(f"bad valve safety settings: {self}")
 
 
 @dataclass
@@ -58,8 +86,12 @@ class PlantEmulator:
         codec: Codec,
         telemetry_every: int = 10,
         config: ControllerConfig | None = None,
+        safety: ValveSafety | None = None,
+        faults: PlantFaults | None = None,
     ) -> None:
         self.scenario = scenario
+        self.safety = safety or ValveSafety()
+        self.faults = faults
         self.codec = codec
         self.model = scenario.model
         self.params = scenario.plant
@@ -72,12 +104,21 @@ class PlantEmulator:
         self.kinetic0 = 0.5 * self.params.mass_kg * self.x[1] ** 2
         self.energy = [0.0] * N_POWER
         self.k = 0
-        hold_u2 = self.params.u2_for_pressure_v(scenario.initial_supply_pressure_pa)
-        self.applied: tuple[float, float] = (0.0, hold_u2)  # what the valves do now (u1, u2)
+        self.safe_output = (0.0, self.params.u2_min_v)  # spool centred, PRV at minimum
+        self.applied: tuple[float, float] = self.safe_output  # what the valves do now (u1, u2)
         self.applied_sample: int | None = None
         self.valve_state = ValveState.DISABLED
         self.counters = Counters()
+        self.supervisor = StreamSupervisor(self.safety.trust)
+        self.log = RateLimitedLog("hil plant")
+        self.events: list[tuple[float, str]] = []  # (scenario time, what): state changes, faults
+        self.last_valid_k: int | None = None
+        self._rearm = 0  # consecutive valid commands since the acknowledgement, in FAULT
         self._assembler = GroupAssembler(codec, "command")
+        self._first_command_message = codec.messages("command")[0].name
+        self._parts: dict[int, list[Frame]] = {}  # frames of a command being assembled
+        self._lagged: dict[float, PlantParams] = {}
+        self.actuated: list[tuple[int, int, bytes]] = []  # (k, id, data) of frames acted upon
         # sub-stepping of the current interval: commands switch at sub-step boundaries
         self.n_sub = scenario.integrator.substeps(self.period_s)
         self.h = self.period_s / self.n_sub
@@ -100,15 +141,22 @@ class PlantEmulator:
         return self.k >= self.n
 
     def sensor_frames(self) -> list[Frame]:
-        """The position frame(s) of sample k: the true position, through the DBC's resolution."""
-        sample = PositionSample(self.k % 65536, self.x[0], 0)
+        """The position frame(s) of sample k: the true position, through the DBC's resolution
+        (and through the sensor's injected faults, if any)."""
+        y = self.x[0]
+        if self.faults is not None:
+            reported = self.faults.sensor(self.k * self.period_s, y)
+            if reported is None:
+                return []  # sensor dropout: nothing on the bus
+            y = reported
+        sample = PositionSample(self.k % 65536, y, 0)
         try:
             return encode_position(self.codec, sample)
         except EncodeError:
             # Beyond the sensor's range (e.g. pushed into an end stop by a fault): report a fault.
             self.counters.add("sensor_out_of_range")
             lo, hi = self.scenario.plant.stroke_min_m, self.scenario.plant.stroke_max_m
-            clamped = min(max(self.x[0], lo), hi)
+            clamped = min(max(y, lo), hi)
             return encode_position(self.codec, PositionSample(self.k % 65536, clamped, 1))
 
     def telemetry_frames(self) -> list[Frame]:
@@ -146,42 +194,127 @@ class PlantEmulator:
         return sum(v for k, v in self.counters.counts.items() if k.startswith("rejected_"))
 
     # ----------------------------------------------------------------- frames in
+    def _event(self, what: str) -> None:
+        self.events.append((self.k * self.period_s, what))
+        self.log.event("event", f"t={self.k * self.period_s:.3f} s: {what}")
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.counters.add(f"rejected_{reason}")
+        self.log.event(f"rejected {reason}", detail)
+
     def on_frame(self, frame: Frame, t_rel_s: float) -> None:
-        """A received frame, ``t_rel_s`` after the current sample's deadline."""
+        """A received frame, ``t_rel_s`` after the current sample's deadline.
+
+        Every frame is classified; only a valid, trusted, fresh command moves the valves.
+        """
         try:
             part = self.codec.decode(*frame)
         except DecodeError as exc:
-            self.counters.add(f"rejected_{exc.reason}")
+            if exc.reason == "wrong_crc":
+                self.supervisor.error(E2EStatus.WRONG_CRC)
+            self._reject(exc.reason, str(exc))
             return
         if part.group != "command":
+            if part.group == "position":  # somebody else sends the sensor's frames
+                self._reject("foreign_sensor_frame", f"{part.message} from another node")
             return  # controller status and the like: not for the valves
-        fields = self._assembler.add(part)
-        if fields is None or part.sample is None:
+        if part.sample is not None and part.message == self._first_command_message:
+            if sample_delta(self.k % 65536, part.sample) > 0:
+                self.counters.add("late_commands")  # arrived after the period of its sample
+        if part.sample is not None and self.applied_sample is not None:
+            behind = sample_delta(self.applied_sample, part.sample)
+            if behind >= 0:  # not newer than the command in force: obsolete, whatever its E2E
+                self._reject("duplicate" if behind == 0 else "out_of_order",
+                             f"{part.message} for sample {part.sample}, {behind} behind the "
+                             f"command in force")
+                return
+        status = self.supervisor.classify(part.message, part.alive)
+        if not self.supervisor.usable(status):
+            self._reject(
+                f"e2e_{status.name.lower()}",
+                f"{part.message} sample {part.sample}: {status.name}"
+                + ("" if self.supervisor.trusted else " (stream not trusted yet)"),
+            )
             return
+        if part.sample is None:
+            return
+        self._parts.setdefault(part.sample, []).append(frame)
+        fields = self._assembler.add(part)
+        if fields is None:
+            return
+        frames = self._parts.pop(part.sample, [frame])
+        if len(self._parts) > 16:
+            self._parts.clear()
         try:
             cmd = command_from_fields(part.sample, fields)
         except DecodeError as exc:
-            self.counters.add(f"rejected_{exc.reason}")
+            self._reject(exc.reason, str(exc))
             return
         current = self.k % 65536
         age = sample_delta(current, cmd.sample)  # 0: answers this sample, > 0: late
         if age < 0:
-            self.counters.add("rejected_future_sample")
+            self._reject("future_sample", f"command for sample {cmd.sample} during {current}")
             return
-        if age > 0:
-            self.counters.add("late_commands")  # arrived after the period of its sample
-        if self.applied_sample is not None and sample_delta(cmd.sample, self.applied_sample) <= 0:
-            self.counters.add("duplicate_or_stale_commands")  # older than what is in force
+        if age > self.safety.max_command_age:
+            self._reject("stale_command", f"command for sample {cmd.sample} is {age} samples old")
             return
-        u1 = cmd.u1_v if cmd.mode == Mode.ACTIVE else 0.0  # not ACTIVE: spool to centre
-        self.valve_state = ValveState(int(cmd.mode))
+        self.last_valid_k = self.k - age
         self.applied_sample = cmd.sample
+        u = self._valve_output(cmd)
+        if u is None:
+            return
+        for f in frames:
+            self.actuated.append((self.k, f.arbitration_id, f.data))
         # in force from the first sub-step boundary at or after its arrival (never in the past)
         boundary = max(self.j, min(self.n_sub, math.ceil(max(t_rel_s, 0.0) / self.h - 1e-9)))
-        self._pending.append((boundary, (u1, cmd.u2_v)))
+        self._pending.append((boundary, u))
         if age == 0 and self.k < self.n:
             self.answered[self.k] = True
             self.switch_s[self.k] = boundary * self.h
+
+    def _valve_output(self, cmd: ValveCommand) -> tuple[float, float] | None:
+        """The valve state machine for one valid command; the output it gives, or None."""
+        if self.valve_state == ValveState.FAULT:
+            if cmd.mode in (Mode.HOLD, Mode.DISABLE):
+                self._rearm += 1  # acknowledged: count valid commands from here
+            elif self._rearm:
+                self._rearm += 1
+            else:
+                self.counters.add("fault_commands_ignored")
+            if self._rearm < self.safety.rearm_commands:
+                return None  # still in FAULT: the output stays safe
+            self._event(f"re-armed after {self._rearm} valid commands")
+            self._rearm = 0
+        new = {
+            Mode.DISABLE: ValveState.DISABLED,
+            Mode.HOLD: ValveState.HOLD,
+            Mode.ACTIVE: ValveState.ACTIVE,
+        }[cmd.mode]
+        if new != self.valve_state:
+            self._event(f"valve {self.valve_state.name} -> {new.name}")
+            self.valve_state = new
+        if new == ValveState.ACTIVE:
+            return (cmd.u1_v, cmd.u2_v)
+        if new == ValveState.HOLD:
+            return (0.0, cmd.u2_v)  # spool centred, supply as commanded
+        return self.safe_output
+
+    def _watchdog(self) -> None:
+        """At the end of a sample: trip to FAULT when valid commands stopped."""
+        if self.valve_state in (ValveState.FAULT, ValveState.DISABLED) or self.last_valid_k is None:
+            return
+        silent = self.k - self.last_valid_k
+        if silent >= self.safety.watchdog_samples:
+            self.counters.add("watchdog_trips")
+            self.supervisor.error(E2EStatus.NO_NEW_DATA)
+            self._event(
+                f"watchdog: no valid command for {silent} samples -> FAULT "
+                f"(u1 = 0 V, PRV at minimum)"
+            )
+            self.valve_state = ValveState.FAULT
+            self._rearm = 0
+            self._pending = []
+            self._u = self.safe_output
 
     def has_answer(self) -> bool:
         return self.k < self.n and bool(self.answered[self.k])
@@ -199,10 +332,22 @@ class PlantEmulator:
         if j == 0:
             self._x_start = self.x
         t = self.k * self.period_s + j * self.h
-        self.x, dw = rk4_step(self.model, t, self.x, self._u, self.params, self.h)
+        u, params = self._u, self.params
+        if self.faults is not None:
+            u = (self.faults.spool(t, u[0]), u[1])
+            tau = self.faults.prv_time_constant(t, params.prv_time_constant_s)
+            if tau != params.prv_time_constant_s:
+                params = self._lagged_params(tau)
+        self.x, dw = rk4_step(self.model, t, self.x, u, params, self.h)
         self.energy[:] = [a + b for a, b in zip(self.energy, dw, strict=True)]
         self.j = j + 1
         self._interval_ns += time.perf_counter_ns() - start
+
+    def _lagged_params(self, tau: float) -> PlantParams:
+        cached = self._lagged.get(tau)
+        if cached is None:
+            cached = self._lagged[tau] = dataclasses.replace(self.params, prv_time_constant_s=tau)
+        return cached
 
     def finish_interval(self) -> None:
         """Integrate what is left of [t_k, t_k+1), record sample k, move to k + 1."""
@@ -220,6 +365,7 @@ class PlantEmulator:
         self._interval_ns = 0
         self.j = 0
         self.k += 1
+        self._watchdog()
 
     def skip_sample(self) -> None:
         """The loop fell a whole period behind: sample k is never sent, its interval still is
@@ -244,6 +390,15 @@ class PlantEmulator:
             "kinetic_change_j": 0.5 * self.params.mass_kg * self.x[1] ** 2 - self.kinetic0,
             "counters": dict(self.counters.counts),
             "missed_samples": int(np.count_nonzero(~self.answered[:n])),
+            "e2e": dict(self.supervisor.counts),
+            "valve_state": self.valve_state.name,
+            "events": self.events,
+            "safety": {
+                "watchdog_samples": self.safety.watchdog_samples,
+                "max_command_age": self.safety.max_command_age,
+                "rearm_commands": self.safety.rearm_commands,
+                "ok_to_trust": self.safety.trust.ok_to_trust,
+            },
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -256,6 +411,13 @@ class PlantEmulator:
         out["switch_s"] = self.switch_s[:n]
         out["answered"] = self.answered[:n]
         return out
+
+    def fault_report(self) -> dict[str, Any]:
+        return (
+            {}
+            if self.faults is None
+            else {"injected": dict(self.faults.injected), "first_t_s": dict(self.faults.first_t)}
+        )
 
 
 Sender = Callable[[Frame], None]

@@ -80,7 +80,7 @@ def test_emulator_ignores_stale_and_future_commands() -> None:
     assert emu.counters.get("rejected_future_sample") == 1
     emu.on_frame(encode_command(sender, ValveCommand(0, 1.0, 2.0))[0], 0.0)
     emu.on_frame(encode_command(sender, ValveCommand(0, 3.0, 2.0))[0], 0.0)  # duplicate
-    assert emu.counters.get("duplicate_or_stale_commands") == 1
+    assert emu.counters.get("rejected_duplicate") == 1
 
 
 def test_sensor_frame_carries_the_true_position_at_dbc_resolution() -> None:

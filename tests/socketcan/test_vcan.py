@@ -7,7 +7,7 @@ import can
 import numpy as np
 import pytest
 
-from hil.bus import BusConfig, id_filters, open_bus
+from hil.bus import BusConfig, id_filters, open_bus, to_message
 from hil.codec import Codec, load_profile
 from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
 from hil.io import BusPort
@@ -65,12 +65,28 @@ def test_lockstep_loop_on_vcan0_equals_offline() -> None:
 
 
 def test_error_frames_are_counted_not_fatal() -> None:
+    """An error frame on vcan0 reaches the port, is counted, and the next frame still arrives.
+
+    The kernel delivers error frames only to sockets whose CAN_RAW_ERR_FILTER matches; python-can's
+    socketcan bus sets it to all classes unless ``ignore_rx_error_frames``. The deaf bus is the
+    control: without the filter the error frame never shows, so the count is the kernel's doing.
+    """
+    codec = Codec(load_profile("default"))
     port = BusPort(open_bus(VCAN))
+    deaf = can.Bus(interface="socketcan", channel="vcan0", ignore_rx_error_frames=True)
     tx = can.Bus(interface="socketcan", channel="vcan0")
+    position = encode_position(codec, PositionSample(5, 0.02))[0]
     try:
         tx.send(can.Message(arbitration_id=0x20000080, is_error_frame=True, data=bytes(8)))
-        assert port.recv(1.0) is None
-        assert port.counters.get("error_frames") + port.frames_rx <= 1
+        tx.send(to_message(position))
+        assert port.recv(10.0) is None  # the error frame: dropped, counted
+        assert port.counters.counts == {"error_frames": 1}
+        assert port.recv(10.0) == position  # not fatal: the next frame is delivered
+        assert port.frames_rx == 1
+        got = deaf.recv(10.0)
+        assert got is not None and not got.is_error_frame
+        assert got.arbitration_id == position.arbitration_id
     finally:
         tx.shutdown()
+        deaf.shutdown()
         port.close()
