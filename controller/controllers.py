@@ -313,7 +313,9 @@ class Backstepping(_ObserverBased):
         d1 = obs.d1
         if self.variable_pressure:
             psd = variable_supply_pressure(self.model, self.config.supply, yd1, yd2, d1)
-            self.u2_v = self.model.u2_for_pressure_v(psd)
+            step = self.config.supply.max_rate_pa_per_s * self.period_s / self.model.prv_gain_pa_per_v
+            target = self.model.u2_for_pressure_v(psd)
+            self.u2_v = min(max(target, self.u2_v - step), self.u2_v + step)  # rate limit
             self.supply_pressure_pa = self.model.supply_pressure_command_pa(self.u2_v)
         ps = self.supply_pressure_pa
         self.error_m = position_m - yd

@@ -26,9 +26,12 @@ class SupplyPressureParams:
     # load but the unobservable share of x3 + d1, and on the physical plant it absorbs the model's
     # eq 8 error (it swings +-12 m/s^2 against a true +-2): False drops it from the law.
     use_load_estimate: bool = True
+    # The PRV command never moves faster than this (a pressure step is a hydraulic shock);
+    # 1e9 Pa/s = 10 bar per millisecond. It only binds at the start, where OFDESC leaves 50 bar.
+    max_rate_pa_per_s: float = 1.0e9
 
     def __post_init__(self) -> None:
-        for name in ("fixed_pressure_pa", "nominal_u1_v", "margin_pa"):
+        for name in ("fixed_pressure_pa", "nominal_u1_v", "margin_pa", "max_rate_pa_per_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ParameterError(f"SupplyPressureParams.{name} must be finite and >= 0: {v!r}")

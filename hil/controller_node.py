@@ -10,20 +10,65 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from controller.controllers import Controller
-from hil.codec import AliveSupervisor, Codec, Frame, sample_delta
+from hil.codec import Codec, Frame, sample_delta
 from hil.e2e import E2EStatus
 from hil.errors import DecodeError, EncodeError
-from hil.frames import GroupAssembler, Mode, ValveCommand, encode_command, position_from_fields
+from hil.frames import (
+    GroupAssembler,
+    Mode,
+    ValveCommand,
+    ValveState,
+    encode_command,
+    position_from_fields,
+)
 from hil.plant_node import Counters
-from plant_emulator.errors import InvalidInput
+from hil.supervision import RateLimitedLog, StreamSupervisor, TrustPolicy
+from plant_emulator.errors import InvalidInput, ParameterError
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
+
+
+@dataclass(frozen=True)
+class ControllerSafety:
+    """The controller's supervision of its input and its own limits.
+
+    * no valid position for ``position_timeout_s`` -> FAULT: a safe command (u1 = 0, PRV at its
+      minimum, mode HOLD) is sent, and repeated every timeout while nothing arrives;
+    * a sensor that reports exactly the same position for ``freeze_samples`` samples while the
+      reference or the estimate says it moves faster than ``freeze_speed_mps`` is frozen: FAULT;
+    * a position further than ``max_innovation_m`` from the prediction is implausible: not used
+      (the controller coasts); ``implausible_to_fault`` of them in a row -> FAULT;
+    * the valve reporting FAULT (telemetry) -> FAULT, so that the valve gets its acknowledgement;
+    * leaving FAULT needs ``rearm_frames`` consecutive valid, plausible positions, answered with
+      HOLD commands; then the controller restarts from the measured position (ACTIVE);
+    * soft limits: no u1 that drives further out beyond ``stroke -+ soft_margin_m``.
+    """
+
+    position_timeout_s: float = 0.02
+    rearm_frames: int = 20
+    freeze_samples: int = 20
+    freeze_speed_mps: float = 1e-3
+    max_innovation_m: float = 2e-3
+    implausible_to_fault: int = 5
+    soft_margin_m: float = 0.005
+    trust: TrustPolicy = field(default_factory=TrustPolicy)
+
+    def __post_init__(self) -> None:
+        if not (
+            self.position_timeout_s > 0
+            and self.rearm_frames >= 1
+            and self.freeze_samples >= 2
+            and self.max_innovation_m > 0
+            and self.implausible_to_fault >= 1
+            and self.soft_margin_m >= 0
+        ):
+            raise ParameterError(f"bad controller safety settings: {self}")
 
 
 class ControllerNode:
@@ -36,20 +81,42 @@ class ControllerNode:
         period_s: float,
         samples: int | None = None,
         status_every: int = 10,
+        safety: ControllerSafety | None = None,
     ) -> None:
         self.controller = controller
         self.codec = codec
         self.period_s = period_s
         self.samples = samples
         self.status_every = max(0, status_every)
+        self.safety = safety or ControllerSafety()
+        p = controller.model
+        self.soft_min_m = p.stroke_min_m + self.safety.soft_margin_m
+        self.soft_max_m = p.stroke_max_m - self.safety.soft_margin_m
+        reach = controller.trajectory.max_abs_position_m
+        if reach > min(-self.soft_min_m, self.soft_max_m):
+            raise ParameterError(
+                f"the trajectory reaches {reach:.4f} m, beyond the soft limits "
+                f"[{self.soft_min_m:.4f}, {self.soft_max_m:.4f}] m of the stroke"
+            )
         self.counters = Counters()
-        self.supervisor = AliveSupervisor()
+        self.supervisor = StreamSupervisor(self.safety.trust)
+        self.log = RateLimitedLog("hil controller")
         self._assembler = GroupAssembler(codec, "position")
         self._position_names = {m.name for m in codec.messages("position")}
         self.last_sample: int | None = None
         self.k = -1  # unwrapped index of the last answered sample
         self._last_frames: list[Frame] = []
         self.state = "INIT"
+        self.fault_reason = ""
+        self.events: list[tuple[int, float, str]] = []  # (t_ns, scenario time, what)
+        self._good_in_fault = 0
+        self._last_valid_ns: int | None = None
+        self._last_safe_ns = 0
+        self._same_count = 0
+        self._last_y: float | None = None
+        self._prev_y: float | None = None
+        self._implausible = 0
+        self.valve_fault_seen = False
         # one tuple per answered sample, turned into arrays by arrays(): cheap in the loop
         self._log: list[tuple[float, ...]] = []
         self._tx: dict[int, int] = {}
@@ -60,6 +127,66 @@ class ControllerNode:
     def done(self) -> bool:
         return self.samples is not None and self.k >= self.samples - 1
 
+    # ----------------------------------------------------------------- faults
+    def _reject(self, reason: str, detail: str) -> None:
+        self.counters.add(f"rejected_{reason}")
+        self.log.event(f"rejected {reason}", detail)
+
+    def _fault(self, t_ns: int, reason: str) -> None:
+        if self.state != "FAULT":
+            self.counters.add("faults")
+            self.events.append((t_ns, self.k * self.period_s, f"FAULT: {reason}"))
+            self.log.event(
+                "FAULT",
+                f"t={self.k * self.period_s:.3f} s: {reason}; safe command "
+                "(u1 = 0 V, PRV at minimum) until re-armed",
+            )
+        self.state = "FAULT"
+        self.fault_reason = reason
+        self._good_in_fault = 0
+
+    def _safe_frames(self, sample: int) -> list[Frame]:
+        cmd = ValveCommand(sample % 65536, 0.0, self.controller.model.u2_min_v, Mode.HOLD)
+        return encode_command(self.codec, cmd)
+
+    def deadline_ns(self) -> int | None:
+        """When the position timeout expires next (None before the first valid position)."""
+        if self._last_valid_ns is None:
+            return None
+        base = (
+            self._last_valid_ns
+            if self.state != "FAULT"
+            else max(self._last_valid_ns, self._last_safe_ns)
+        )
+        return base + round(self.safety.position_timeout_s * 1e9)
+
+    def on_timeout(self, now_ns: int) -> list[Frame]:
+        """Called when no frame came: FAULT and the safe command once the position is overdue."""
+        deadline = self.deadline_ns()
+        if deadline is None or now_ns < deadline:
+            return []
+        if self.state != "FAULT":
+            self.supervisor.error(E2EStatus.NO_NEW_DATA, now_ns)
+            self.counters.add("position_timeouts")
+            self._fault(
+                now_ns, f"no valid position for {self.safety.position_timeout_s * 1e3:g} ms"
+            )
+        self._last_safe_ns = now_ns
+        self.counters.add("safe_commands_unsolicited")
+        return self._safe_frames((self.last_sample or 0) + 1)
+
+    def _telemetry(self, fields: dict[str, float], t_ns: int) -> None:
+        state = fields.get("valve_state")
+        if state is not None and int(state) == ValveState.FAULT:
+            if not self.valve_fault_seen:
+                self.counters.add("valve_fault_reports")
+            self.valve_fault_seen = True
+            if self.state == "ACTIVE":
+                self._fault(t_ns, "the valve reports FAULT: acknowledge and re-arm")
+        elif state is not None:
+            self.valve_fault_seen = False
+
+    # ----------------------------------------------------------------- frames in
     def on_frame(self, frame: Frame, t_rx_ns: int) -> list[Frame]:
         """A received frame -> the command frames to send now (maybe none).
 
@@ -69,13 +196,36 @@ class ControllerNode:
         try:
             part = self.codec.decode(*frame)
         except DecodeError as exc:
-            self.counters.add(f"rejected_{exc.reason}")
+            if exc.reason == "wrong_crc":
+                self.supervisor.error(E2EStatus.WRONG_CRC, t_rx_ns)
+            self._reject(exc.reason, str(exc))
+            return []
+        if part.group == "telemetry":
+            self._telemetry(part.fields, t_rx_ns)
             return []
         if part.message not in self._position_names:
-            return []  # telemetry of the rig: not an input of the controller
-        status = self.supervisor.check(part.message, part.alive)
-        self.counters.add(f"e2e_{status.name.lower()}")
-        if status == E2EStatus.REPEATED:
+            return []  # other nodes' frames: not an input of the controller
+        if part.sample is not None and self.last_sample is not None:
+            d = sample_delta(part.sample, self.last_sample)
+            if (
+                d == 0
+                and part.alive is not None
+                and part.alive == self.supervisor.last_alive.get(part.message)
+            ):
+                self._reject("duplicate", f"{part.message} sample {part.sample} twice")
+                return []
+            if d < 0:
+                self._reject(
+                    "out_of_order", f"{part.message} sample {part.sample} after {self.last_sample}"
+                )
+                return []
+        status = self.supervisor.classify(part.message, part.alive, t_rx_ns)
+        if not self.supervisor.usable(status):
+            self._reject(
+                f"e2e_{status.name.lower()}",
+                f"{part.message} sample {part.sample}: "
+                f"{status.name}" + ("" if self.supervisor.trusted else " (not trusted yet)"),
+            )
             return []
         fields = self._assembler.add(part)
         if fields is None or part.sample is None:
@@ -83,32 +233,108 @@ class ControllerNode:
         try:
             pos = position_from_fields(part.sample, fields)
         except DecodeError as exc:
-            self.counters.add(f"rejected_{exc.reason}")
+            self._reject(exc.reason, str(exc))
             return []
         if pos.sensor_status != 0:
-            self.counters.add("rejected_sensor_fault")
+            self._reject("sensor_fault", f"sensor reports status {pos.sensor_status}")
             return []
         if self.last_sample is not None:
             d = sample_delta(pos.sample, self.last_sample)
             if d == 0:  # the emulator repeated a sample we answered: answer it again
                 self.counters.add("repeated_samples")
                 return list(self._last_frames)
-            if d < 0:
-                self.counters.add("stale_samples")
-                return []
             if d > 1:
                 self.counters.add("skipped_samples", d - 1)
-                self.controller.coast(pos.position_m, d - 1)
             k = self.k + d
         else:
+            d = 1
             k = pos.sample
+        if not self._plausible(pos.position_m, d, k, t_rx_ns):
+            return []
+        self._last_valid_ns = t_rx_ns
+        if self.state == "FAULT":
+            return self._in_fault(k, pos.sample, pos.position_m, t_rx_ns)
+        if d > 1:
+            self.controller.coast(pos.position_m, d - 1)
         return self._answer(k, pos.sample, pos.position_m, t_rx_ns)
+
+    def _plausible(self, y: float, d: int, k: int, t_ns: int) -> bool:
+        """Freeze and jump checks of the sensor; False: do not use this sample."""
+        s = self.safety
+        if self._last_y is not None and y == self._last_y:
+            self._same_count += d
+        else:
+            self._same_count = 0
+        moving = (
+            abs(self.controller.trajectory.reference(k * self.period_s)[1]) > s.freeze_speed_mps
+        )
+        moving = moving or abs(self.controller.estimates().get("x2_mps", 0.0)) > s.freeze_speed_mps
+        if self._same_count >= s.freeze_samples and moving and self.state != "FAULT":
+            self.counters.add("sensor_freeze_detected")
+            self._fault(
+                t_ns,
+                f"sensor frozen: {self._same_count + 1} identical positions while "
+                "the cylinder should move",
+            )
+        if self._last_y is not None and self._prev_y is not None and self.state == "ACTIVE":
+            predicted = self._last_y + (self._last_y - self._prev_y) * d
+            if abs(y - predicted) > s.max_innovation_m:
+                self._implausible += 1
+                self._reject(
+                    "implausible_position",
+                    f"position {y:.6f} m is {abs(y - predicted) * 1e3:.2f} mm off the prediction",
+                )
+                if self._implausible >= s.implausible_to_fault:
+                    self._fault(t_ns, f"{self._implausible} implausible positions in a row")
+                    self._prev_y, self._last_y = self._last_y, y
+                return False
+        self._implausible = 0
+        self._prev_y, self._last_y = self._last_y, y
+        return True
+
+    def _in_fault(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:
+        """FAULT: answer with the safe command; re-arm after enough good samples."""
+        self._good_in_fault += 1
+        if (
+            self._good_in_fault < self.safety.rearm_frames
+            or self._same_count > 0
+            or (self.valve_fault_seen and self._good_in_fault < 2 * self.safety.rearm_frames)
+        ):
+            self.last_sample, self.k = sample, k
+            frames = self._safe_frames(sample)
+            self._last_frames = frames
+            self._post = (
+                k,
+                sample,
+                t_rx_ns,
+                0,
+                y,
+                k * self.period_s,
+                0.0,
+                self.controller.model.u2_min_v,
+            )
+            return frames
+        self.controller.reset()
+        self.events.append(
+            (t_rx_ns, k * self.period_s, f"re-armed after {self._good_in_fault} good positions")
+        )
+        self.log.event(
+            "re-armed",
+            f"t={k * self.period_s:.3f} s after {self._good_in_fault} "
+            "good positions: controller restarted from the measured position",
+        )
+        self.counters.add("rearms")
+        self.state = "ACTIVE"
+        return self._answer(k, sample, y, t_rx_ns)
 
     def _answer(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:
         start = time.perf_counter_ns()
         t = k * self.period_s
         try:
             u1, u2 = self.controller.step(t, y)
+            if (y >= self.soft_max_m and u1 > 0.0) or (y <= self.soft_min_m and u1 < 0.0):
+                self.counters.add("soft_limit_clamps")  # never drive further out of the stroke
+                u1 = 0.0
             frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.ACTIVE))
             self.state = "ACTIVE"
         except (InvalidInput, EncodeError) as exc:
@@ -229,9 +455,15 @@ def run_controller(
     """Serve position frames until done, idle, or told to stop. Returns why it stopped."""
     last_rx = now_ns()
     while not stop():
-        f = recv(0.05)
+        wait = 0.05
+        deadline = node.deadline_ns()
+        if deadline is not None:
+            wait = min(wait, max(0.0, (deadline - now_ns()) / 1e9))
+        f = recv(wait)
         t = now_ns()
         if f is None:
+            for c in node.on_timeout(t):
+                send(c)
             limit = settings.idle_timeout_s if node.answered else settings.startup_timeout_s
             if (t - last_rx) / 1e9 > limit:
                 return "idle"

@@ -218,15 +218,17 @@ class PlantEmulator:
             if part.group == "position":  # somebody else sends the sensor's frames
                 self._reject("foreign_sensor_frame", f"{part.message} from another node")
             return  # controller status and the like: not for the valves
-        if part.sample is not None and part.message == self._first_command_message:
-            if sample_delta(self.k % 65536, part.sample) > 0:
-                self.counters.add("late_commands")  # arrived after the period of its sample
+        first = part.message == self._first_command_message
+        if part.sample is not None and first and sample_delta(self.k % 65536, part.sample) > 0:
+            self.counters.add("late_commands")  # arrived after the period of its sample
         if part.sample is not None and self.applied_sample is not None:
             behind = sample_delta(self.applied_sample, part.sample)
             if behind >= 0:  # not newer than the command in force: obsolete, whatever its E2E
-                self._reject("duplicate" if behind == 0 else "out_of_order",
-                             f"{part.message} for sample {part.sample}, {behind} behind the "
-                             f"command in force")
+                self._reject(
+                    "duplicate" if behind == 0 else "out_of_order",
+                    f"{part.message} for sample {part.sample}, {behind} behind the "
+                    f"command in force",
+                )
                 return
         status = self.supervisor.classify(part.message, part.alive)
         if not self.supervisor.usable(status):

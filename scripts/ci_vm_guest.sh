@@ -1,0 +1,55 @@
+#!/bin/sh
+# The part of the CI VM stage that runs INSIDE the vcan VM, in one boot (scripts/ci_vm_stage.py
+# starts it through scripts/vcan_vm.py; the cwd is the repository, shared read-write).
+#
+#   sh scripts/ci_vm_guest.sh OUT     OUT: a directory relative to the repository
+#
+# 1. pytest -m socketcan tests/socketcan (the project's venv)  -> OUT/junit.xml, OUT/pytest.rc
+# 2. candump -L vcan0 around a lockstep `hil run` over vcan0   -> OUT/vm-run/, OUT/hil-run.rc,
+#                                                                  OUT/candump.log
+# Every step runs even if an earlier one failed; the host judges the results. The capture is
+# framed by two marker frames on 0x7FF (not in the DBC): the first proves candump is listening
+# before the run starts, the last that it has written everything the run sent.
+# Nothing here measures time: under software emulation it means nothing.
+set -u
+out=${1:?usage: ci_vm_guest.sh OUT}
+py="$PWD/.venv/bin/python"  # absolute path: no shims, no PATH lookups (process starts are slow)
+mkdir -p "$out"
+echo "[vm] kernel $(uname -r), up $(cut -d' ' -f1 /proc/uptime) s at the first command"
+
+step() { echo "[vm] === $* ($(date -u +%T))"; }
+
+# wait_for PATTERN: until the capture contains PATTERN (at most ~120 s)
+wait_for() {
+    i=0
+    until grep -q "$1" "$out/candump.log" 2>/dev/null; do
+        i=$((i + 1))
+        [ "$i" -le 600 ] || { echo "[vm] candump never captured $1"; return 1; }
+        sleep 0.2
+    done
+}
+
+step "1. pytest -m socketcan tests/socketcan"
+"$py" -m pytest -p no:cacheprovider -m socketcan tests/socketcan -rs -v \
+    --junitxml="$out/junit.xml"
+echo $? >"$out/pytest.rc"
+
+step "2. candump -L vcan0 around hil run --mode lockstep --interface socketcan --channel vcan0"
+candump -L vcan0 >"$out/candump.log" &
+dump=$!
+cansend vcan0 7FF#5354415254  # "START"
+rc=0
+wait_for '7FF#5354415254' || rc=1
+if [ "$rc" -eq 0 ]; then
+    "$py" -m hil run --mode lockstep --interface socketcan --channel vcan0 \
+        --controllers ofdesc --duration-s 0.5 --out "$out/vm-run" --no-plots
+    rc=$?
+fi
+echo "$rc" >"$out/hil-run.rc"
+cansend vcan0 7FF#454E44  # "END"
+wait_for '7FF#454E44'
+echo $? >"$out/candump.rc"
+kill "$dump" 2>/dev/null
+wait "$dump" 2>/dev/null
+echo "[vm] captured $(wc -l <"$out/candump.log") frames"
+step "done"
