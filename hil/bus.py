@@ -176,7 +176,7 @@ def _af_can_works() -> bool:
 def open_bus(cfg: BusConfig, can_filters: list[dict[str, Any]] | None = None) -> can.BusABC:
     """``can.Bus`` for the configuration; :class:`BusError` with a hint when it fails."""
     kwargs = dict(cfg.kwargs)
-    if cfg.interface not in ("udp_multicast", "virtual"):
+    if cfg.interface not in ("udp_multicast", "virtual", "hil_faults"):
         kwargs.setdefault("bitrate", cfg.bitrate)
     try:
         return can.Bus(

@@ -28,7 +28,7 @@ from hil.frames import (
     position_from_fields,
 )
 from hil.plant_node import Counters
-from hil.supervision import RateLimitedLog, StreamSupervisor, TrustPolicy
+from hil.supervision import USABLE, RateLimitedLog, StreamSupervisor, TrustPolicy
 from plant_emulator.errors import InvalidInput, ParameterError
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
@@ -108,6 +108,7 @@ class ControllerNode:
         self._last_frames: list[Frame] = []
         self.state = "INIT"
         self.fault_reason = ""
+        self.first_seen: dict[str, float] = {}  # scenario time each kind of event first happened
         self.events: list[tuple[int, float, str]] = []  # (t_ns, scenario time, what)
         self._good_in_fault = 0
         self._last_valid_ns: int | None = None
@@ -130,9 +131,11 @@ class ControllerNode:
     # ----------------------------------------------------------------- faults
     def _reject(self, reason: str, detail: str) -> None:
         self.counters.add(f"rejected_{reason}")
+        self.first_seen.setdefault(f"rejected_{reason}", max(self.k, 0) * self.period_s)
         self.log.event(f"rejected {reason}", detail)
 
     def _fault(self, t_ns: int, reason: str) -> None:
+        self.first_seen.setdefault("fault", max(self.k, 0) * self.period_s)
         if self.state != "FAULT":
             self.counters.add("faults")
             self.events.append((t_ns, self.k * self.period_s, f"FAULT: {reason}"))
@@ -220,6 +223,8 @@ class ControllerNode:
                 )
                 return []
         status = self.supervisor.classify(part.message, part.alive, t_rx_ns)
+        if status not in (E2EStatus.OK, E2EStatus.INITIAL):
+            self.first_seen.setdefault(f"e2e_{status.name.lower()}", max(self.k, 0) * self.period_s)
         if not self.supervisor.usable(status):
             self._reject(
                 f"e2e_{status.name.lower()}",
@@ -406,6 +411,9 @@ class ControllerNode:
             "last_k": self.k,
             "counters": dict(self.counters.counts),
             "state": self.state,
+            "e2e": dict(self.supervisor.counts),
+            "events": self.events,
+            "fault_reason": self.fault_reason,
         }
 
     def arrays(self) -> dict[str, np.ndarray]:

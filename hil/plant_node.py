@@ -34,7 +34,7 @@ from hil.frames import (
 )
 from hil.plant_faults import PlantFaults
 from hil.sim import PlantRecorder, Scenario
-from hil.supervision import RateLimitedLog, StreamSupervisor, TrustPolicy
+from hil.supervision import USABLE, RateLimitedLog, StreamSupervisor, TrustPolicy
 from plant_emulator.errors import ParameterError
 from plant_emulator.integrator import rk4_step
 from plant_emulator.model import N_POWER, POWER_INDEX
@@ -112,7 +112,11 @@ class PlantEmulator:
         self.supervisor = StreamSupervisor(self.safety.trust)
         self.log = RateLimitedLog("hil plant")
         self.events: list[tuple[float, str]] = []  # (scenario time, what): state changes, faults
+        self.first_seen: dict[
+            str, float
+        ] = {}  # scenario time each kind of rejection first happened
         self.last_valid_k: int | None = None
+        self.sent_since_valid = 0  # sensor frames sent since the last valid command
         self._rearm = 0  # consecutive valid commands since the acknowledgement, in FAULT
         self._assembler = GroupAssembler(codec, "command")
         self._first_command_message = codec.messages("command")[0].name
@@ -200,6 +204,7 @@ class PlantEmulator:
 
     def _reject(self, reason: str, detail: str) -> None:
         self.counters.add(f"rejected_{reason}")
+        self.first_seen.setdefault(f"rejected_{reason}", self.k * self.period_s)
         self.log.event(f"rejected {reason}", detail)
 
     def on_frame(self, frame: Frame, t_rel_s: float) -> None:
@@ -231,6 +236,8 @@ class PlantEmulator:
                 )
                 return
         status = self.supervisor.classify(part.message, part.alive)
+        if status not in (E2EStatus.OK, E2EStatus.INITIAL):
+            self.first_seen.setdefault(f"e2e_{status.name.lower()}", self.k * self.period_s)
         if not self.supervisor.usable(status):
             self._reject(
                 f"e2e_{status.name.lower()}",
@@ -261,6 +268,7 @@ class PlantEmulator:
             self._reject("stale_command", f"command for sample {cmd.sample} is {age} samples old")
             return
         self.last_valid_k = self.k - age
+        self.sent_since_valid = 0
         self.applied_sample = cmd.sample
         u = self._valve_output(cmd)
         if u is None:
@@ -305,9 +313,12 @@ class PlantEmulator:
         """At the end of a sample: trip to FAULT when valid commands stopped."""
         if self.valve_state in (ValveState.FAULT, ValveState.DISABLED) or self.last_valid_k is None:
             return
-        silent = self.k - self.last_valid_k
+        # count the samples the sensor really sent since the last valid command: if the emulator
+        # itself stalled (skipped samples), the valve electronics were not waiting either
+        silent = self.sent_since_valid
         if silent >= self.safety.watchdog_samples:
             self.counters.add("watchdog_trips")
+            self.first_seen.setdefault("watchdog_trip", self.k * self.period_s)
             self.supervisor.error(E2EStatus.NO_NEW_DATA)
             self._event(
                 f"watchdog: no valid command for {silent} samples -> FAULT "
@@ -354,6 +365,8 @@ class PlantEmulator:
     def finish_interval(self) -> None:
         """Integrate what is left of [t_k, t_k+1), record sample k, move to k + 1."""
         k = self.k
+        if self.sensor_tx_ns[k] or self.answered[k]:
+            self.sent_since_valid += 1
         if not self.answered[k]:
             self.counters.add("missed_samples")
         x_start = self.x if self.j == 0 else self._x_start

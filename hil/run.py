@@ -34,7 +34,9 @@ from hil.bus import (
 from hil.codec import Codec, load_profile
 from hil.controller_node import ControllerNode, ControllerRunSettings, run_controller
 from hil.errors import HilError
+from hil.fault_spec import FaultRule, parse_faults, rules_to_spec
 from hil.io import BusPort
+from hil.plant_faults import PlantFaults
 from hil.plant_node import MODES, PlantEmulator, PlantRunSettings, run_plant
 from hil.rt import add_rt_options, apply_realtime, machine_info, options_from_args, release_realtime
 from hil.scenario_args import log, scenario_from_args
@@ -54,6 +56,45 @@ def bus_config_from_args(args: argparse.Namespace, udp_port: int | None = None) 
         config_file=args.can_config,
         kwargs=parse_bus_kwargs(args.bus_kwarg),
         udp_port=udp_port,
+    )
+
+
+def add_fault_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--faults",
+        default=None,
+        metavar="SPEC",
+        help="inject faults: rules 'kind:key=value,...' separated by ';' or @file "
+        "(see hil.fault_spec: drop, delay, duplicate, reorder, corrupt, "
+        "sensor_freeze, sensor_noise, sensor_spike, sensor_dropout, "
+        "sensor_quantise, spool_stuck, prv_slow)",
+    )
+    p.add_argument(
+        "--fault-seed", type=int, default=1, help="seed of the fault generator (default 1)"
+    )
+
+
+def with_faults(
+    cfg: BusConfig, rules: list[FaultRule], seed: int, report: Path | None
+) -> BusConfig:
+    """The same bus behind the fault injection interface, if any bus rule applies."""
+    bus_rules = [r for r in rules if r.is_bus]
+    if not bus_rules:
+        return cfg
+    kwargs: dict[str, Any] = {
+        **cfg.kwargs,
+        "inner_interface": cfg.interface,
+        "faults": rules_to_spec(bus_rules),
+        "seed": seed,
+    }
+    if report is not None:
+        kwargs["report"] = str(report)
+    return BusConfig(
+        "hil_faults",
+        cfg.channel,
+        cfg.bitrate,
+        kwargs,
+        f"{cfg.reason}; faults injected ({len(bus_rules)} rules)",
     )
 
 
@@ -126,6 +167,7 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
         "(default OUT/bus.log)",
     )
     p.add_argument("--no-log", action="store_true", help="do not record the bus")
+    add_fault_options(p)
     p.add_argument(
         "--catch-up",
         choices=("skip", "burst"),
@@ -152,7 +194,10 @@ def cmd_plant(args: argparse.Namespace) -> int:
     codec = Codec(load_profile(args.profile))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bus_cfg = bus_config_from_args(args)
+    rules = [r for r in parse_faults(args.faults) if r.node == "plant"]
+    bus_cfg = with_faults(
+        bus_config_from_args(args), rules, args.fault_seed, out / "faults_plant.json"
+    )
     log(
         f"hil plant: {bus_cfg.describe()}, profile {args.profile}, {args.mode}, "
         f"{scenario.rate_hz:g} Hz, {scenario.duration_s:g} s"
@@ -163,7 +208,16 @@ def cmd_plant(args: argparse.Namespace) -> int:
         channel_name=bus_cfg.channel or "can0",
         wire_bitrate=bus_cfg.bitrate if args.wire_time else None,
     )
-    emu = PlantEmulator(scenario, codec, telemetry_every=args.telemetry_every, config=config)
+    plant_rules = [r for r in rules if not r.is_bus]
+    emu = PlantEmulator(
+        scenario,
+        codec,
+        telemetry_every=args.telemetry_every,
+        config=config,
+        faults=PlantFaults(plant_rules, args.fault_seed) if plant_rules else None,
+    )
+    for r in rules:
+        log(f"hil plant: fault injected: {r.describe()}")
     settings = PlantRunSettings(
         mode=args.mode,
         lockstep_timeout_s=args.lockstep_timeout_s,
@@ -203,6 +257,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
                 "realtime": rt.as_dict(),
                 "wire_time": bool(args.wire_time),
                 "machine": machine_info(),
+                "plant_faults": emu.fault_report(),
+                "actuated": [(k, i, d.hex()) for k, i, d in emu.actuated],
+                "first_seen": emu.first_seen,
             }
         )
         if not args.no_log:
@@ -267,6 +324,13 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         help="stop when no position frame arrived for this long (default 10)",
     )
     p.add_argument("--out", default=None, help="directory for controller.json/.npz (default: none)")
+    p.add_argument(
+        "--wait-for-go",
+        action="store_true",
+        help="after start-up, wait for a line on stdin before listening (a spare "
+        "controller that takes over at a chosen moment)",
+    )
+    add_fault_options(p)
     add_wire_time_option(p)
     add_rt_options(p)
     add_bus_options(p)
@@ -286,8 +350,16 @@ def cmd_controller(args: argparse.Namespace) -> int:
     ctrl = make_controller(args.controller, config, parse_trajectory(args.trajectory), period)
     samples = round(args.duration_s * args.rate_hz) if args.duration_s else None
     node = ControllerNode(ctrl, codec, period, samples=samples, status_every=args.status_every)
-    bus_cfg = bus_config_from_args(args)
+    out_dir = Path(args.out) if args.out else None
+    rules = [r for r in parse_faults(args.faults) if r.node == "controller"]
+    bus_cfg = with_faults(
+        bus_config_from_args(args),
+        rules,
+        args.fault_seed,
+        out_dir / "faults_controller.json" if out_dir else None,
+    )
     ids = {m.frame_id for m in codec.messages("position")}
+    ids |= {m.frame_id for m in codec.messages("telemetry") if "valve_state" in m.fields}
     port = BusPort(
         open_bus(bus_cfg, can_filters=id_filters(ids)),
         wire_bitrate=bus_cfg.bitrate if args.wire_time else None,
@@ -300,6 +372,11 @@ def cmd_controller(args: argparse.Namespace) -> int:
     log(f"hil controller: real-time settings: {rt.describe()}")
     flag = _StopFlag()
     print(READY, flush=True)
+    if args.wait_for_go:
+        sys.stdin.readline()
+        while port.recv(0.0) is not None:  # what queued up while waiting is old news
+            pass
+        log("hil controller: taking over now")
     why = "error"
     try:
         why = run_controller(
@@ -324,6 +401,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
                     "bus": port.stats(),
                     "controller": args.controller,
                     "realtime": rt.as_dict(),
+                    "first_seen": node.first_seen,
                 }
             )
             _write_npz(out / "controller.npz", node.arrays())
@@ -491,6 +569,8 @@ def run_one(
         common.append("--mlock")
     if args.wire_time:
         common.append("--wire-time")
+    if getattr(args, "faults", None):
+        common += ["--faults", args.faults, "--fault-seed", str(args.fault_seed)]
     ctrl_cmd = [
         *_python_args(),
         "controller",
@@ -532,24 +612,64 @@ def run_one(
         plant_cmd += ["--cpus", args.plant_cpus]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     ctrl = plant = None
+    spare: subprocess.Popen[str] | None = None
+    kill_ctrl = getattr(args, "kill_controller_at", None)
+    restart_ctrl = getattr(args, "restart_controller_at", None)
+    kill_plant = getattr(args, "kill_plant_at", None)
     try:
         ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.PIPE, text=True, env=env)
         _wait_ready(ctrl, timeout_s=60.0)
+        if restart_ctrl is not None:  # started now, so that it is ready when it is needed
+            spare_cmd = [*ctrl_cmd, "--wait-for-go"]
+            spare_cmd[spare_cmd.index("--out") + 1] = str(sub / "restarted")
+            spare = subprocess.Popen(
+                spare_cmd,
+                stdout=subprocess.PIPE,
+                stdin=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+            _wait_ready(spare, timeout_s=60.0)
         plant = subprocess.Popen(plant_cmd, env=env)
+        t_start = time.monotonic() + 0.2  # the emulator's first sample (its start delay)
         slack = 60.0 + (20.0 if args.mode == "realtime" else 10.0) * scenario.duration_s
+        actions = sorted(
+            (t, what)
+            for t, what in (
+                (kill_ctrl, "kill_controller"),
+                (restart_ctrl, "restart"),
+                (kill_plant, "kill_plant"),
+            )
+            if t is not None
+        )
+        rc = None
+        for t_act, what in actions:
+            while plant.poll() is None and time.monotonic() < t_start + t_act:
+                time.sleep(0.001)  # a process fault at a wall-clock instant of the scenario
+            log(f"hil run: process fault at t = {time.monotonic() - t_start:.3f} s: {what}")
+            if what == "kill_controller":
+                ctrl.kill()
+            elif what == "kill_plant":
+                plant.kill()
+            elif what == "restart" and spare is not None and spare.stdin is not None:
+                spare.stdin.write("go\n")
+                spare.stdin.flush()
         try:
             rc = plant.wait(slack)
         except subprocess.TimeoutExpired:
             raise HilError(f"the emulator did not finish within {slack:g} s") from None
-        try:
-            ctrl.wait(15.0)
-        except subprocess.TimeoutExpired:
-            _terminate(ctrl)
-        if rc != 0:
+        for proc in (ctrl, spare):
+            if proc is not None:
+                try:
+                    proc.wait(15.0)
+                except subprocess.TimeoutExpired:
+                    _terminate(proc)
+        if rc != 0 and kill_plant is None:
             raise HilError(f"the emulator failed (exit {rc}); see its messages above")
     finally:
         _terminate(plant)
         _terminate(ctrl)
+        _terminate(spare)
     return sub
 
 
@@ -660,6 +780,20 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="out/run", help="output directory (default out/run)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     add_wire_time_option(p)
+    add_fault_options(p)
+    g = p.add_argument_group("process faults (scenario seconds; realtime)")
+    g.add_argument(
+        "--kill-controller-at", type=float, default=None, help="SIGKILL the controller at this time"
+    )
+    g.add_argument(
+        "--restart-controller-at",
+        type=float,
+        default=None,
+        help="start a new controller at this time (it must re-arm)",
+    )
+    g.add_argument(
+        "--kill-plant-at", type=float, default=None, help="SIGKILL the emulator at this time"
+    )
     g = p.add_argument_group("real-time settings of both processes (fall back with a message)")
     g.add_argument(
         "--rt-priority", type=int, default=0, help="SCHED_FIFO priority 1..99 (default 0)"
