@@ -227,7 +227,7 @@ class ControllerNode:
             self.first_seen.setdefault(f"e2e_{status.name.lower()}", max(self.k, 0) * self.period_s)
         if not self.supervisor.usable(status):
             self._reject(
-                f"e2e_{status.name.lower()}",
+                f"e2e_{status.name.lower()}" if status not in USABLE else "untrusted",
                 f"{part.message} sample {part.sample}: "
                 f"{status.name}" + ("" if self.supervisor.trusted else " (not trusted yet)"),
             )

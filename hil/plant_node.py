@@ -240,7 +240,7 @@ class PlantEmulator:
             self.first_seen.setdefault(f"e2e_{status.name.lower()}", self.k * self.period_s)
         if not self.supervisor.usable(status):
             self._reject(
-                f"e2e_{status.name.lower()}",
+                f"e2e_{status.name.lower()}" if status not in USABLE else "untrusted",
                 f"{part.message} sample {part.sample}: {status.name}"
                 + ("" if self.supervisor.trusted else " (stream not trusted yet)"),
             )
