@@ -17,9 +17,11 @@ from hil.canbits import frame_bits
 from hil.codec import Frame
 from hil.errors import BusError
 from hil.plant_node import Counters
+from hil.supervision import RateLimitedLog
 
-#: Consecutive send failures after which the bus counts as down.
+#: Consecutive send or receive failures after which the bus counts as down.
 MAX_CONSECUTIVE_SEND_ERRORS = 50
+MAX_CONSECUTIVE_RECV_ERRORS = 50
 
 
 def _spin_until(now_ns: Callable[[], int]) -> Callable[[int], None]:
@@ -64,6 +66,9 @@ class BusPort:
         self._record: list[tuple[int, Frame, bool]] = []
         self._epoch_offset = time.time() - time.monotonic_ns() / 1e9
         self._send_errors_in_row = 0
+        self._recv_errors_in_row = 0
+        self._last_rx_timestamp: float | None = None
+        self.log = RateLimitedLog(f"bus {channel_name}")
         self.frames_tx = 0
         self.frames_rx = 0
         # udp_multicast loops a sender's datagrams back to it; a real bus does not. Frames equal
@@ -76,6 +81,7 @@ class BusPort:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             self.counters.add("send_errors")
+            self.log.event("send error", f"{type(exc).__name__}: {exc}")
             self._send_errors_in_row += 1
             if self._send_errors_in_row >= MAX_CONSECUTIVE_SEND_ERRORS:
                 raise BusError(
@@ -123,20 +129,41 @@ class BusPort:
         try:
             msg = self.bus.recv(timeout=max(timeout_s, 0.0))
         except (can.CanError, OSError, ValueError) as exc:
-            # ValueError: a malformed datagram (udp_multicast unpacking); never fatal
+            # ValueError: a malformed datagram (udp_multicast unpacking); one is never fatal, a
+            # bus that only fails is down (bus-off, interface removed, socket error)
             self.counters.add(f"recv_errors_{type(exc).__name__}")
+            self._recv_errors_in_row += 1
+            self.log.event("receive error", f"{type(exc).__name__}: {exc}")
+            if self._recv_errors_in_row >= MAX_CONSECUTIVE_RECV_ERRORS:
+                raise BusError(
+                    f"bus down: {self._recv_errors_in_row} receive errors in a row ({exc})"
+                ) from exc
             return None
+        self._recv_errors_in_row = 0
         if msg is None:
             return None
         if msg.is_error_frame:
             self.counters.add("error_frames")
+            self.log.event(
+                "error frame", f"ID 0x{msg.arbitration_id:X} data {bytes(msg.data).hex()}"
+            )
             return None
         if msg.is_remote_frame:
             self.counters.add("remote_frames")
+            self.log.event("remote frame", f"ID 0x{msg.arbitration_id:X}")
             return None
         if msg.is_fd and len(msg.data) > 8:
             self.counters.add("rejected_fd_frames")
+            self.log.event(
+                "CAN FD frame", f"ID 0x{msg.arbitration_id:X} with {len(msg.data)} bytes"
+            )
             return None
+        ts = msg.timestamp
+        if ts and self._last_rx_timestamp is not None and ts < self._last_rx_timestamp - 1e-3:
+            self.counters.add("timestamp_backwards")  # counted; control never uses rx stamps
+            self.log.event("timestamp backwards", f"{ts:.6f} after {self._last_rx_timestamp:.6f}")
+        if ts:
+            self._last_rx_timestamp = ts
         frame = Frame(msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id))
         key = (frame.arbitration_id, frame.data)
         if key in self._recent_tx:
