@@ -1,0 +1,162 @@
+"""Fault injection: the spec language, the python-can bus wrapper, the plant-side faults."""
+
+import math
+import uuid
+
+import can
+import pytest
+
+from hil.fault_spec import parse_faults, rules_to_spec
+from hil.faults import FaultInjectionBus
+from hil.plant_faults import PlantFaults
+from plant_emulator.errors import ParameterError
+
+
+def test_spec_parses_and_round_trips() -> None:
+    rules = parse_faults(
+        "drop:id=0x110,p=0.1,t1=1,t2=2; delay:id=272,ms=5;sensor_freeze:t1=2,t2=2.5"
+    )
+    assert [r.kind for r in rules] == ["drop", "delay", "sensor_freeze"]
+    assert rules[0].can_id == 0x110 and rules[0].p == 0.1 and rules[0].node == "controller"
+    assert rules[1].params == {"ms": 5.0}
+    assert rules[2].node == "plant" and not rules[2].is_bus
+    again = parse_faults(rules_to_spec(rules))
+    assert [(r.kind, r.can_id, r.p, r.t1, r.t2, r.params) for r in again] == [
+        (r.kind, r.can_id, r.p, r.t1, r.t2, r.params) for r in rules
+    ]
+    assert parse_faults("drop:id=0x100")[0].node == "plant"  # the sensor's frames
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "explode",
+        "drop:p=2",
+        "drop:id=zz",
+        "delay:id=0x110",
+        "drop:colour=red",
+        "drop:dir=up",
+        "sensor_noise:t1=1",
+    ],
+)
+def test_bad_specs_are_clear_errors(bad: str) -> None:
+    with pytest.raises(ParameterError):
+        parse_faults(bad)
+
+
+def test_spec_from_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    path = tmp_path / "faults.txt"
+    path.write_text("# a campaign entry\ndrop:id=0x110,burst=3\ncorrupt:id=0x110,p=0.5\n")
+    assert [r.kind for r in parse_faults(f"@{path}")] == ["drop", "corrupt"]
+
+
+def _pair(faults: str, seed: int = 3) -> tuple[can.BusABC, can.BusABC]:
+    ch = f"f-{uuid.uuid4().hex[:6]}"
+    tx = can.Bus(
+        interface="hil_faults", channel=ch, inner_interface="virtual", faults=faults, seed=seed
+    )
+    rx = can.Bus(interface="virtual", channel=ch)
+    return tx, rx
+
+
+def _drain(rx: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := rx.recv(0.05)) is not None:
+        out.append(m)
+    return out
+
+
+def test_registered_as_a_python_can_interface() -> None:
+    tx, rx = _pair("")
+    try:
+        assert isinstance(tx, FaultInjectionBus)
+        tx.send(can.Message(arbitration_id=0x123, data=b"\x01"))
+        assert [bytes(m.data) for m in _drain(rx)] == [b"\x01"]
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def test_burst_drop_duplicate_reorder_and_corrupt() -> None:
+    tx, rx = _pair(
+        "drop:id=0x110,burst=2;duplicate:id=0x100;reorder:id=0x300,burst=1;corrupt:id=0x301,byte=0"
+    )
+    try:
+        for i in range(3):
+            for can_id in (0x110, 0x100, 0x300, 0x301):
+                tx.send(can.Message(arbitration_id=can_id, data=bytes([i, 0xAA])))
+        got = _drain(rx)
+        by_id: dict[int, list[bytes]] = {}
+        for m in got:
+            by_id.setdefault(m.arbitration_id, []).append(bytes(m.data))
+        assert by_id[0x110] == [bytes([2, 0xAA])]  # the first two lost
+        assert by_id[0x100] == [bytes([i, 0xAA]) for i in range(3) for _ in (0, 1)]
+        assert by_id[0x300] == [bytes([1, 0xAA]), bytes([0, 0xAA]), bytes([2, 0xAA])]
+        assert len(by_id[0x301]) == 3  # each with exactly one bit of byte 0 flipped
+        assert all(
+            d[1] == 0xAA and bin(d[0] ^ i).count("1") == 1 for i, d in enumerate(by_id[0x301])
+        )
+        stats = tx.stats()  # type: ignore[attr-defined]
+        assert stats["injected"] == {"drop": 2, "duplicate": 3, "reorder": 1, "corrupt": 3}
+        corrupted = [d for kind, _, d in stats["bad_frames"] if kind == "corrupt"]
+        assert sorted(corrupted) == sorted(d.hex() for d in by_id[0x301])
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def test_probability_is_seeded_and_reproducible() -> None:
+    counts = []
+    for _ in range(2):
+        tx, rx = _pair("drop:id=0x110,p=0.3", seed=11)
+        try:
+            for i in range(200):
+                tx.send(can.Message(arbitration_id=0x110, data=bytes([i % 256])))
+            counts.append([m.data[0] for m in _drain(rx)])
+        finally:
+            tx.shutdown()
+            rx.shutdown()
+    assert counts[0] == counts[1]
+    assert 100 < len(counts[0]) < 180  # about 70 % of 200 pass
+
+
+def test_delay_holds_frames_back() -> None:
+    import time
+
+    tx, rx = _pair("delay:id=0x110,ms=30")
+    try:
+        t0 = time.monotonic()
+        tx.send(can.Message(arbitration_id=0x110, data=b"\x07"))
+        assert rx.recv(0.0) is None
+        got = None
+        while got is None and time.monotonic() - t0 < 2.0:
+            tx.recv(0.005)  # the wrapper sends delayed frames while its owner polls it
+            got = rx.recv(0.0)
+        assert got is not None and time.monotonic() - t0 >= 0.03
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def test_plant_faults() -> None:
+    f = PlantFaults(
+        parse_faults(
+            "sensor_freeze:t1=1,t2=2;spool_stuck:t1=3,t2=4;"
+            "prv_slow:tau_s=0.2,t1=5,t2=6;sensor_spike:m=0.01,t1=7"
+        )
+    )
+    assert f.sensor(0.5, 0.01) == 0.01
+    assert f.sensor(1.0, 0.02) == 0.02 and f.sensor(1.5, 0.05) == 0.02  # frozen at t1
+    assert f.sensor(2.0, 0.06) == 0.06
+    assert f.spool(3.0, 4.0) == 4.0 and f.spool(3.5, -2.0) == 4.0 and f.spool(4.0, -2.0) == -2.0
+    assert f.prv_time_constant(5.5, 0.0) == 0.2 and f.prv_time_constant(6.5, 0.0) == 0.0
+    assert f.sensor(7.0, 0.0) == pytest.approx(0.01) and f.sensor(7.001, 0.0) == 0.0  # once
+    g = PlantFaults(parse_faults("sensor_dropout:t1=0,t2=1;sensor_quantise:step_m=0.001,t1=1"))
+    assert g.sensor(0.5, 0.1234) is None
+    assert g.sensor(1.5, 0.1234) == pytest.approx(0.123)
+    n1 = PlantFaults(parse_faults("sensor_noise:sigma_m=1e-4"), seed=5)
+    n2 = PlantFaults(parse_faults("sensor_noise:sigma_m=1e-4"), seed=5)
+    a = [n1.sensor(k * 1e-3, 0.0) for k in range(100)]
+    assert a == [n2.sensor(k * 1e-3, 0.0) for k in range(100)]
+    assert 5e-5 < math.sqrt(sum(x * x for x in a if x is not None) / 100) < 2e-4
+    assert f.injected["sensor_freeze"] >= 2 and "spool_stuck" in f.first_t
