@@ -5,6 +5,7 @@ Sub-commands:
   sim         offline closed loop (no CAN): the paper's comparison, table, plots, summary.json
   sweep       tracking error versus controller rate, and the observer's spectral radii
   jitter      timing benchmark of the real-time loop (timing.json, histograms)
+  campaign    fault campaign: injected faults, detection, safe states (campaign.json)
   plant       the plant emulator process alone (the rig's stand-in, time master)
   controller  the controller process alone (point it at an emulator or a real rig)
 """
@@ -274,6 +275,21 @@ def build_parser() -> argparse.ArgumentParser:
     run_mod.add_run_options(p)
     jitter_mod.add_jitter_options(p)
     p.set_defaults(func=jitter_mod.cmd_jitter, duration_s=60.0, out="out/jitter")
+
+    from hil import campaign as campaign_mod
+
+    p = sub.add_parser(
+        "campaign",
+        help="fault campaign: a matrix of injected faults, one table, campaign.json",
+        description="Run the closed loop in real time once per fault scenario (frame loss, "
+        "corruption, repeated and out-of-order counters, delays, sensor faults, process kills) "
+        "and judge each on detection, safe state within its timeout, no actuation of invalid "
+        "frames, and physical limits. Writes DIR/campaign.json and campaign.txt.",
+    )
+    add_scenario_options(p, many_controllers=False)
+    run_mod.add_run_options(p)
+    campaign_mod.add_campaign_options(p)
+    p.set_defaults(func=campaign_mod.cmd_campaign, duration_s=4.0, out="out/campaign")
 
     p = sub.add_parser(
         "plant",

@@ -276,6 +276,7 @@ class ControllerNode:
         moving = moving or abs(self.controller.estimates().get("x2_mps", 0.0)) > s.freeze_speed_mps
         if self._same_count >= s.freeze_samples and moving and self.state != "FAULT":
             self.counters.add("sensor_freeze_detected")
+            self.first_seen.setdefault("sensor_freeze", k * self.period_s)
             self._fault(
                 t_ns,
                 f"sensor frozen: {self._same_count + 1} identical positions while "
