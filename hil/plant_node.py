@@ -116,7 +116,6 @@ class PlantEmulator:
             str, float
         ] = {}  # scenario time each kind of rejection first happened
         self.last_valid_k: int | None = None
-        self.sent_since_valid = 0  # sensor frames sent since the last valid command
         self._rearm = 0  # consecutive valid commands since the acknowledgement, in FAULT
         self._assembler = GroupAssembler(codec, "command")
         self._first_command_message = codec.messages("command")[0].name
@@ -268,7 +267,6 @@ class PlantEmulator:
             self._reject("stale_command", f"command for sample {cmd.sample} is {age} samples old")
             return
         self.last_valid_k = self.k - age
-        self.sent_since_valid = 0
         self.applied_sample = cmd.sample
         u = self._valve_output(cmd)
         if u is None:
@@ -313,9 +311,9 @@ class PlantEmulator:
         """At the end of a sample: trip to FAULT when valid commands stopped."""
         if self.valve_state in (ValveState.FAULT, ValveState.DISABLED) or self.last_valid_k is None:
             return
-        # count the samples the sensor really sent since the last valid command: if the emulator
-        # itself stalled (skipped samples), the valve electronics were not waiting either
-        silent = self.sent_since_valid
+        # the valve's timer runs in plant time: samples the emulator skipped while it stalled
+        # count too (the cylinder moved on with the held command meanwhile)
+        silent = self.k - self.last_valid_k
         if silent >= self.safety.watchdog_samples:
             self.counters.add("watchdog_trips")
             self.first_seen.setdefault("watchdog_trip", self.k * self.period_s)
@@ -365,8 +363,6 @@ class PlantEmulator:
     def finish_interval(self) -> None:
         """Integrate what is left of [t_k, t_k+1), record sample k, move to k + 1."""
         k = self.k
-        if self.sensor_tx_ns[k] or self.answered[k]:
-            self.sent_since_valid += 1
         if not self.answered[k]:
             self.counters.add("missed_samples")
         x_start = self.x if self.j == 0 else self._x_start
@@ -455,8 +451,11 @@ def run_plant(
     settings: PlantRunSettings,
     clock: Clock | None = None,
     on_sample: Callable[[int], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
 ) -> None:
-    """The emulator's loop: read -> step -> write, until the scenario's samples are done."""
+    """The emulator's loop: read -> step -> write, until the scenario's samples are done.
+
+    ``on_start`` learns the time of sample 0 (monotonic ns) before the loop begins."""
     clock = clock or MonotonicClock()
     period_ns = round(emu.period_s * NS)
     lock = settings.mode == "lockstep"
@@ -465,6 +464,8 @@ def run_plant(
     if settings.catch_up not in ("skip", "burst"):
         raise ValueError("catch_up must be 'skip' or 'burst'")
     start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
+    if on_start is not None:
+        on_start(start)
     sched = Schedule(clock, period_ns, start, policy=settings.catch_up) if not lock else None
     while not emu.finished:
         if sched is not None:

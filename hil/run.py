@@ -43,6 +43,7 @@ from hil.scenario_args import log, scenario_from_args
 from hil.sim import CONTROLLER_SERIES, PLANT_SERIES, Scenario, SimResult, merge_series
 
 READY = "HIL-CONTROLLER-READY"
+PLANT_T0 = "HIL-PLANT-T0"  # followed by the monotonic time of sample 0, in ns
 
 
 # --------------------------------------------------------------------------- shared helpers
@@ -238,7 +239,14 @@ def cmd_plant(args: argparse.Namespace) -> int:
             )
 
     try:
-        run_plant(emu, port.send, port.recv, settings, on_sample=progress)
+        run_plant(
+            emu,
+            port.send,
+            port.recv,
+            settings,
+            on_sample=progress,
+            on_start=lambda t0: print(f"{PLANT_T0} {t0}", flush=True),
+        )
     except HilError as exc:
         status = f"error: {exc}"
         log(f"hil plant: {exc}")
@@ -630,8 +638,8 @@ def run_one(
                 env=env,
             )
             _wait_ready(spare, timeout_s=60.0)
-        plant = subprocess.Popen(plant_cmd, env=env)
-        t_start = time.monotonic() + 0.2  # the emulator's first sample (its start delay)
+        plant = subprocess.Popen(plant_cmd, env=env, stdout=subprocess.PIPE, text=True)
+        t_start = _wait_t0(plant, timeout_s=60.0)
         slack = 60.0 + (20.0 if args.mode == "realtime" else 10.0) * scenario.duration_s
         actions = sorted(
             (t, what)
@@ -671,6 +679,19 @@ def run_one(
         _terminate(ctrl)
         _terminate(spare)
     return sub
+
+
+def _wait_t0(proc: subprocess.Popen[str], timeout_s: float) -> float:
+    """The emulator's sample-0 time (monotonic seconds), from its first line on stdout."""
+    deadline = time.monotonic() + timeout_s
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith(PLANT_T0):
+            return int(line.split()[1]) / 1e9
+        if not line and proc.poll() is not None:
+            raise HilError(f"the emulator exited before it started (exit {proc.returncode})")
+    raise HilError(f"the emulator did not start within {timeout_s:g} s")
 
 
 def _wait_ready(proc: subprocess.Popen[str], timeout_s: float) -> None:

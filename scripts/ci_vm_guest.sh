@@ -8,8 +8,8 @@
 # 2. candump -L vcan0 around a lockstep `hil run` over vcan0   -> OUT/vm-run/, OUT/hil-run.rc,
 #                                                                  OUT/candump.log
 # Every step runs even if an earlier one failed; the host judges the results. The capture is
-# framed by two marker frames on 0x7FF (not in the DBC): the first proves candump is listening
-# before the run starts, the last that it has written everything the run sent.
+# framed by marker frames on 0x7FF (not in the DBC): START (resent until it shows up) proves
+# candump is listening before the run starts, END that it has written everything the run sent.
 # Nothing here measures time: under software emulation it means nothing.
 set -u
 out=${1:?usage: ci_vm_guest.sh OUT}
@@ -19,13 +19,14 @@ echo "[vm] kernel $(uname -r), up $(cut -d' ' -f1 /proc/uptime) s at the first c
 
 step() { echo "[vm] === $* ($(date -u +%T))"; }
 
-# wait_for PATTERN: until the capture contains PATTERN (at most ~120 s)
-wait_for() {
+# mark NAME DATA: put marker frame 7FF#DATA on vcan0 until candump has written it (~2 min at most)
+mark() {
     i=0
-    until grep -q "$1" "$out/candump.log" 2>/dev/null; do
+    until grep -q "7FF#$2" "$out/candump.log" 2>/dev/null; do
         i=$((i + 1))
-        [ "$i" -le 600 ] || { echo "[vm] candump never captured $1"; return 1; }
-        sleep 0.2
+        [ "$i" -le 120 ] || { echo "[vm] candump never captured the $1 marker"; return 1; }
+        if [ "$1" = START ] || [ "$i" -eq 1 ]; then cansend vcan0 "7FF#$2"; fi  # END: once
+        sleep 1
     done
 }
 
@@ -37,17 +38,12 @@ echo $? >"$out/pytest.rc"
 step "2. candump -L vcan0 around hil run --mode lockstep --interface socketcan --channel vcan0"
 candump -L vcan0 >"$out/candump.log" &
 dump=$!
-cansend vcan0 7FF#5354415254  # "START"
-rc=0
-wait_for '7FF#5354415254' || rc=1
-if [ "$rc" -eq 0 ]; then
+if mark START 5354415254; then  # resent until candump listens (its start is slow here)
     "$py" -m hil run --mode lockstep --interface socketcan --channel vcan0 \
         --controllers ofdesc --duration-s 0.5 --out "$out/vm-run" --no-plots
-    rc=$?
+    echo $? >"$out/hil-run.rc"
 fi
-echo "$rc" >"$out/hil-run.rc"
-cansend vcan0 7FF#454E44  # "END"
-wait_for '7FF#454E44'
+mark END 454E44  # once it is in the capture, so is everything the run sent before it
 echo $? >"$out/candump.rc"
 kill "$dump" 2>/dev/null
 wait "$dump" 2>/dev/null

@@ -288,6 +288,7 @@ def check_capture() -> Verdict:
     samples: dict[str, list[int]] = {"SensorPosition": [], "ValveCommand": []}
     by_id: Counter[str] = Counter()
     markers: list[str] = []
+    order = ""  # one letter a line: S(TART), E(ND) marker, F(rame) of the run
     problems: list[str] = []
     lines = done.stdout.splitlines()
     for line in lines:
@@ -298,7 +299,9 @@ def check_capture() -> Verdict:
         frame, rest = m["frame"].upper(), m["rest"]
         if frame in MARKERS:
             markers.append(MARKERS[frame])
+            order += MARKERS[frame][0]
             continue
+        order += "F"
         decoded = re.match(r"(\w+)\((.*)\)$", rest)
         if decoded is None:  # e.g. "Unknown frame id ...", "Wrong data size ..."
             problems.append(line)
@@ -314,8 +317,8 @@ def check_capture() -> Verdict:
     expected = SAMPLES + retrans
     plant_view = vm.get("bus", {}).get("frames_by_id", {})
     errors = []
-    if markers != ["START", "END"]:
-        errors.append(f"markers {markers}, expected START then END")
+    if not re.fullmatch(r"S+F*E", order):
+        errors.append("the capture is not START marker(s), the run, then the END marker")
     if problems:
         errors.append(f"{len(problems)} lines not decoded, first: {problems[0]!r}")
     for msg, got in samples.items():

@@ -116,12 +116,13 @@ def test_watchdog_trips_to_fault_with_safe_output_and_rearm_needs_acknowledgemen
     assert any("re-armed" in what for _, what in emu.events)
 
 
-def test_skipped_samples_of_the_emulator_itself_do_not_trip_the_watchdog() -> None:
+def test_watchdog_runs_in_plant_time_through_a_stall_of_the_emulator() -> None:
     emu, tx = _emu(watchdog_samples=3), codec()
     _sample(emu, _cmd(tx, 0))
     for _ in range(5):
-        emu.skip_sample()  # the emulator stalled: nothing was sent, nothing could be answered
-    assert emu.valve_state == ValveState.ACTIVE
+        emu.skip_sample()  # the emulator stalled; the cylinder moved on with the held command
+    assert emu.valve_state == ValveState.FAULT  # tripped inside the stall, 3 samples in
+    assert emu.events[-1][0] == pytest.approx(3e-3)
 
 
 def test_stale_future_duplicate_and_out_of_order_commands_are_refused() -> None:
