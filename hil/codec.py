@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 
 import cantools
 
-from hil.e2e import COUNTER_MODULUS, E2EStatus, e2e_p01_crc
+from hil.e2e import COUNTER_MODULUS, e2e_p01_crc
 from hil.errors import DecodeError, EncodeError, ProfileError
 from plant_emulator.params import BAR, LPM
 
@@ -465,30 +465,6 @@ class Codec:
                 raise DecodeError("out_of_range", f"{m.name}: alive counter {alive} is not 0..14")
         sample = raw(m.sample) if m.sample is not None else None
         return DecodedPart(m.group, m.name, sample, alive, fields)
-
-
-@dataclass
-class AliveSupervisor:
-    """Per-message receive check of the alive counter (E2E P01 classification)."""
-
-    max_delta: int = 2
-    last: dict[str, int] = field(default_factory=dict)
-
-    def check(self, message: str, alive: int | None) -> E2EStatus:
-        if alive is None:
-            return E2EStatus.OK
-        prev = self.last.get(message)
-        if prev is None:
-            self.last[message] = alive
-            return E2EStatus.INITIAL
-        delta = (alive - prev) % COUNTER_MODULUS
-        if delta == 0:
-            return E2EStatus.REPEATED
-        if delta > self.max_delta:
-            self.last[message] = alive  # resynchronise on the new counter
-            return E2EStatus.WRONG_SEQUENCE
-        self.last[message] = alive
-        return E2EStatus.OK if delta == 1 else E2EStatus.OK_SOME_LOST
 
 
 def sample_delta(new: int, old: int) -> int:

@@ -55,8 +55,3 @@ class E2EStatus(IntEnum):
     WRONG_CRC = 4
     NO_NEW_DATA = 5  # nothing arrived in time (set by the supervisor, not by a frame)
     INITIAL = 6  # first frame after start or resynchronisation
-
-
-def counter_delta(new: int, old: int) -> int:
-    """Forward distance from ``old`` to ``new`` on the 0..14 counter ring."""
-    return (new - old) % COUNTER_MODULUS
