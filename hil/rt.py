@@ -139,7 +139,8 @@ def parse_cpus(spec: str | None) -> tuple[int, ...]:
         raise ParameterError(f"--cpus needs comma-separated CPU numbers, got {spec!r}") from None
 
 
-def add_rt_options(p: Any) -> None:
+def add_rt_options(p: Any, pin: tuple[str, ...] = ("--cpus",)) -> Any:
+    """The real-time options; ``pin`` names the CPU-affinity option(s) (one per process)."""
     g = p.add_argument_group("real-time settings (each falls back with a message if refused)")
     g.add_argument(
         "--rt-priority",
@@ -147,7 +148,9 @@ def add_rt_options(p: Any) -> None:
         default=0,
         help="SCHED_FIFO priority 1..99 for the loop (default 0: normal scheduling)",
     )
-    g.add_argument("--cpus", default=None, help="pin the loop to these CPUs, e.g. 1 or 2,3")
+    for option in pin:
+        who = option.removeprefix("--").removesuffix("-cpus").replace("cpus", "the loop")
+        g.add_argument(option, default=None, help=f"pin {who} to these CPUs, e.g. 1 or 2,3")
     g.add_argument("--mlock", action="store_true", help="mlockall: no page faults in the loop")
     g.add_argument(
         "--gc",
@@ -155,6 +158,7 @@ def add_rt_options(p: Any) -> None:
         default="freeze",
         help="garbage collector in the loop (default freeze: gc.freeze() + disable)",
     )
+    return g
 
 
 def options_from_args(args: Any) -> RealtimeOptions:

@@ -815,19 +815,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--kill-plant-at", type=float, default=None, help="SIGKILL the emulator at this time"
     )
-    g = p.add_argument_group("real-time settings of both processes (fall back with a message)")
-    g.add_argument(
-        "--rt-priority", type=int, default=0, help="SCHED_FIFO priority 1..99 (default 0)"
-    )
-    g.add_argument("--mlock", action="store_true", help="mlockall in both processes")
-    g.add_argument(
-        "--gc",
-        choices=("freeze", "disable", "default"),
-        default="freeze",
-        help="garbage collector in the loops (default freeze)",
-    )
-    g.add_argument("--plant-cpus", default=None, help="pin the emulator to these CPUs")
-    g.add_argument("--controller-cpus", default=None, help="pin the controller to these CPUs")
+    add_rt_options(p, pin=("--plant-cpus", "--controller-cpus"))  # applied in both processes
     add_bus_options(p)
 
 
