@@ -32,7 +32,12 @@ from hil.bus import (
     resolve_bus_config,
 )
 from hil.codec import Codec, load_profile
-from hil.controller_node import ControllerNode, ControllerRunSettings, run_controller
+from hil.controller_node import (
+    ControllerNode,
+    ControllerRunSettings,
+    ControllerSafety,
+    run_controller,
+)
 from hil.errors import HilError
 from hil.fault_spec import FaultRule, parse_faults, rules_to_spec
 from hil.io import BusPort
@@ -331,6 +336,14 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         default=10.0,
         help="stop when no position frame arrived for this long (default 10)",
     )
+    p.add_argument(
+        "--position-timeout-s",
+        type=float,
+        default=ControllerSafety().position_timeout_s,
+        help="no valid position for this long -> FAULT and the safe command (default "
+        f"{ControllerSafety().position_timeout_s:g} s). A lockstep emulator is not real time: "
+        "hil run --mode lockstep passes 10 s, so that the timeout only guards a dead peer",
+    )
     p.add_argument("--out", default=None, help="directory for controller.json/.npz (default: none)")
     p.add_argument(
         "--wait-for-go",
@@ -357,7 +370,14 @@ def cmd_controller(args: argparse.Namespace) -> int:
     period = 1.0 / args.rate_hz
     ctrl = make_controller(args.controller, config, parse_trajectory(args.trajectory), period)
     samples = round(args.duration_s * args.rate_hz) if args.duration_s else None
-    node = ControllerNode(ctrl, codec, period, samples=samples, status_every=args.status_every)
+    node = ControllerNode(
+        ctrl,
+        codec,
+        period,
+        samples=samples,
+        status_every=args.status_every,
+        safety=ControllerSafety(position_timeout_s=args.position_timeout_s),
+    )
     out_dir = Path(args.out) if args.out else None
     rules = [r for r in parse_faults(args.faults) if r.node == "controller"]
     bus_cfg = with_faults(
@@ -490,7 +510,10 @@ def run_inprocess(
     ctrl_codec = Codec(load_profile(profile))
     emu = PlantEmulator(scenario, plant_codec, config=config)
     ctrl = make_controller(name, config, scenario.trajectory, scenario.period_s)
-    node = ControllerNode(ctrl, ctrl_codec, scenario.period_s, samples=scenario.samples)
+    safety = ControllerSafety(position_timeout_s=0.02 if mode == "realtime" else 10.0)
+    node = ControllerNode(
+        ctrl, ctrl_codec, scenario.period_s, samples=scenario.samples, safety=safety
+    )
     plant_port = BusPort(can.Bus(interface=interface, channel=channel))
     ids = {m.frame_id for m in ctrl_codec.messages("position")}
     ctrl_port = BusPort(can.Bus(interface=interface, channel=channel, can_filters=id_filters(ids)))
@@ -587,7 +610,10 @@ def run_one(
         "--out",
         str(sub),
         "--idle-timeout-s",
-        "5",
+        "5" if args.mode == "realtime" else "30",
+        "--position-timeout-s",
+        # lockstep is as slow as the machine makes it: the timeout then only guards a dead peer
+        str(ControllerSafety().position_timeout_s) if args.mode == "realtime" else "10",
         *common,
     ]
     if args.controller_cpus:

@@ -17,14 +17,16 @@ writes goes to ``out/vm-stage/`` (gitignored, cleared at the start). The checks:
 4. Malformed frames from ``cansend`` rejected and counted by the project's nodes, kernel
    receive filters and error frames (tests in tests/socketcan, so part of (1) too).
 
-Usage: ``python3 scripts/ci_vm_stage.py`` from anywhere (needs ``.venv``: ``make test`` makes
-it; root the first time, to apt-get the VM's packages). Exit status 0 when all four checks
-pass, 1 otherwise; the VM's own failures are reported with their reason (timeout, no qemu, no
-kernel). Python 3.11 standard library only.
+Usage: ``python3 scripts/ci_vm_stage.py [--vm-timeout S]`` from anywhere (needs ``.venv``:
+``make test`` makes it; root the first time, to apt-get the VM's packages). ``.ci/run`` runs it
+after ``make test``. Exit status 0 when all four checks pass, 1 otherwise; the VM's own failures
+are reported with their reason (timeout, no qemu, no kernel). Python 3.11 standard library only.
 """
 
 from __future__ import annotations
 
+import argparse
+import csv
 import json
 import math
 import re
@@ -46,7 +48,7 @@ OUT_REL = Path("out/vm-stage")
 OUT = REPO / OUT_REL
 DBC = REPO / "dbc" / "hil_ehs.dbc"
 
-VM_TIMEOUT_S = 900  # boot + everything in the VM; measured ~3 min on 2 busy cores
+VM_TIMEOUT_S = 900  # boot + everything in the VM; measured 2.3-2.8 min on 2 cores
 HOST_RUN_TIMEOUT_S = 600
 CONTROLLER = "OFDESC"
 DURATION_S, RATE_HZ = 0.5, 1000  # as in ci_vm_guest.sh (hil run's default rate)
@@ -220,6 +222,40 @@ def compared_values(summary: dict[str, Any]) -> dict[str, float]:
     return {k: float(v) for k, v in values.items()}
 
 
+def rel_diff(x: float, y: float) -> float:
+    """Relative difference; 0 for equal values (and two NaNs), NaN if only one is NaN."""
+    if x == y or (math.isnan(x) and math.isnan(y)):
+        return 0.0
+    return abs(x - y) / max(abs(x), abs(y))
+
+
+def compare_series(a: Path, b: Path) -> str:
+    """Column by column comparison of two time series CSVs (information, not a criterion)."""
+    try:
+        with open(a) as fa, open(b) as fb:
+            rows_a, rows_b = list(csv.reader(fa)), list(csv.reader(fb))
+    except OSError as exc:
+        return f"not compared ({exc})"
+    if not rows_a or not rows_b or rows_a[0] != rows_b[0] or len(rows_a) != len(rows_b):
+        return "different columns or lengths"
+    header = rows_a[0]
+    worst = dict.fromkeys(header, 0.0)
+    for ra, rb in zip(rows_a[1:], rows_b[1:], strict=True):
+        for col, x, y in zip(header, ra, rb, strict=True):
+            if x != y:
+                try:
+                    diff = rel_diff(float(x), float(y))
+                except ValueError:  # not numbers
+                    diff = math.inf
+                worst[col] = max(worst[col], math.inf if math.isnan(diff) else diff)
+    differ = sorted((c for c in header if worst[c]), key=lambda c: -worst[c])
+    if not differ:
+        return f"all {len(header)} columns bit-identical"
+    more = f" and {len(differ) - 3} more" if len(differ) > 3 else ""
+    largest = ", ".join(f"{c} {worst[c]:.2g}" for c in differ[:3])
+    return f"{len(header) - len(differ)}/{len(header)} columns identical; rel. diff {largest}{more}"
+
+
 def check_lockstep(host_rc: int) -> Verdict:
     name = "(2) lockstep hil run: socketcan vcan0 (VM) vs udp_multicast (host)"
     vm_rc = read_rc("hil-run.rc")
@@ -235,26 +271,16 @@ def check_lockstep(host_rc: int) -> Verdict:
     a, b = compared_values(host), compared_values(vm)
     if a.keys() != b.keys():
         return Verdict(name, False, f"different keys: {sorted(a.keys() ^ b.keys())}")
-
-    def rel_diff(x: float, y: float) -> float:
-        if x == y or (math.isnan(x) and math.isnan(y)):
-            return 0.0
-        return abs(x - y) / max(abs(x), abs(y))  # nan if only one is nan: fails below
-
     rel = {key: rel_diff(a[key], b[key]) for key in a}
     worst_key = max(rel, key=lambda k: math.inf if math.isnan(rel[k]) else rel[k])
     worst = rel[worst_key]
     identical = sum(r == 0.0 for r in rel.values())
-    csv = f"timeseries_{CONTROLLER}.csv"
-    try:
-        same_series = (OUT / "host-run" / csv).read_bytes() == (OUT / "vm-run" / csv).read_bytes()
-    except OSError:
-        same_series = False
+    csv_name = f"timeseries_{CONTROLLER}.csv"
     detail = (
         f"{identical}/{len(a)} values identical, largest relative difference {worst:.3g}"
         f"{f' ({worst_key})' if worst else ''}; max|e| {b['max_abs_error_mm']:.6g} mm, "
-        f"RMS {b['rms_error_mm']:.6g} mm, supply {b['energy_kj.supply']:.6g} kJ; "
-        f"{csv} {'bit-identical' if same_series else 'DIFFERS'}"
+        f"RMS {b['rms_error_mm']:.6g} mm, supply {b['energy_kj.supply']:.6g} kJ; {csv_name}: "
+        + compare_series(OUT / "host-run" / csv_name, OUT / "vm-run" / csv_name)
     )
     return Verdict(name, worst <= REL_TOL, detail)
 
@@ -367,6 +393,14 @@ def hil_run_argv(out: Path, interface: list[str]) -> list[str]:
 
 
 def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--vm-timeout",
+        type=float,
+        default=VM_TIMEOUT_S,
+        help=f"hard limit for the VM, boot included, in seconds (default {VM_TIMEOUT_S})",
+    )
+    vm_timeout = parser.parse_args().vm_timeout
     started = time.monotonic()
     if not PYTHON.exists():
         say(f"ERROR: {PYTHON} does not exist: run `make test` (or `make .venv/.installed`) first")
@@ -374,7 +408,7 @@ def main() -> int:
     shutil.rmtree(OUT, ignore_errors=True)
     OUT.mkdir(parents=True)
 
-    say("preparing the VM (packages, kernel, initramfs; cached in ~/.cache/hil-vm)")
+    say("preparing the VM (packages, kernel, initramfs; cached outside the repository)")
     rc, _, prep_s = run_logged([sys.executable, str(VM), "prepare"], OUT / "prepare.log", 1800)
     if rc != 0:
         say(
@@ -391,27 +425,15 @@ def main() -> int:
         HOST_RUN_TIMEOUT_S,
     )
 
-    say(f"VM: one boot for everything (timeout {VM_TIMEOUT_S} s)")
+    say(f"VM: one boot for everything (timeout {vm_timeout:g} s)")
     # relative path: the guest's cwd is the repository, whatever its absolute path
     guest = f"sh scripts/ci_vm_guest.sh {OUT_REL}"
-    vm_rc, vm_lines, vm_s = run_logged(
-        [
-            sys.executable,
-            str(VM),
-            "run",
-            "--timeout",
-            str(VM_TIMEOUT_S),
-            "--cwd",
-            str(REPO),
-            "--",
-            guest,
-        ],
-        OUT / "vm.log",
-        VM_TIMEOUT_S + 120,
-    )
+    vm_argv = [sys.executable, str(VM), "run", "--timeout", f"{vm_timeout:g}"]
+    vm_argv += ["--cwd", str(REPO), "--", guest]
+    vm_rc, vm_lines, vm_s = run_logged(vm_argv, OUT / "vm.log", vm_timeout + 120)
     if vm_rc == EXIT_TIMEOUT:
         say(
-            f"ERROR: the VM did not finish within {VM_TIMEOUT_S} s and was killed; "
+            f"ERROR: the VM did not finish within {vm_timeout:g} s and was killed; "
             "the checks below see only what it wrote before"
         )
     elif vm_rc == EXIT_SETUP:

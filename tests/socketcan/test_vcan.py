@@ -1,6 +1,8 @@
-"""Real SocketCAN on vcan0: codec frames through the kernel, kernel filters, a lockstep loop.
+"""Real SocketCAN on vcan0: codec frames through the kernel, kernel filters, a lockstep loop,
+error frames. Malformed frames from cansend: test_malformed.py.
 
-Skipped (with the reason) where the kernel has no AF_CAN or vcan0 does not exist.
+Skipped (with the reason) where the kernel has no AF_CAN or vcan0 does not exist. In CI they run
+in the VM of scripts/ci_vm_stage.py; natively: create vcan0, then ``make test-socketcan``.
 """
 
 import can
@@ -56,11 +58,14 @@ def test_kernel_receive_filters_drop_other_ids() -> None:
 
 def test_lockstep_loop_on_vcan0_equals_offline() -> None:
     sc = Scenario(duration_s=0.3)
-    result, emu, _ = run_inprocess("ofdesc", sc, interface="socketcan", channel="vcan0")
+    result, emu, node = run_inprocess("ofdesc", sc, interface="socketcan", channel="vcan0")
     wire = WireModel("default")
     offline = simulate("ofdesc", sc, measure=wire.measure, actuate=wire.actuate)
-    np.testing.assert_array_equal(result.series["y_m"], offline.series["y_m"])
-    np.testing.assert_array_equal(result.series["u1_v"], offline.series["u1_v"])
+    # lockstep must not depend on speed (this runs in a slow VM in CI): if it differs, the
+    # counters usually say why (a wall-clock timeout that fired, a retransmission)
+    why = f"plant {emu.result()['counters']}, controller {node.result()['counters']}"
+    np.testing.assert_array_equal(result.series["y_m"], offline.series["y_m"], err_msg=why)
+    np.testing.assert_array_equal(result.series["u1_v"], offline.series["u1_v"], err_msg=why)
     assert emu.result()["missed_samples"] == 0
 
 
