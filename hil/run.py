@@ -652,7 +652,7 @@ def run_one(
     kill_plant = getattr(args, "kill_plant_at", None)
     try:
         ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.PIPE, text=True, env=env)
-        _wait_ready(ctrl, timeout_s=60.0)
+        _wait_ready(ctrl, timeout_s=180.0)
         if restart_ctrl is not None:  # started now, so that it is ready when it is needed
             spare_cmd = [*ctrl_cmd, "--wait-for-go"]
             spare_cmd[spare_cmd.index("--out") + 1] = str(sub / "restarted")
@@ -663,10 +663,15 @@ def run_one(
                 text=True,
                 env=env,
             )
-            _wait_ready(spare, timeout_s=60.0)
+            _wait_ready(spare, timeout_s=180.0)
         plant = subprocess.Popen(plant_cmd, env=env, stdout=subprocess.PIPE, text=True)
-        t_start = _wait_t0(plant, timeout_s=60.0)
-        slack = 60.0 + (20.0 if args.mode == "realtime" else 10.0) * scenario.duration_s
+        t_start = _wait_t0(plant, timeout_s=180.0)
+        # lockstep is as slow as the machine: inside a software-emulated VM 0.5 s took a minute
+        slack = (
+            60.0 + 20.0 * scenario.duration_s
+            if args.mode == "realtime"
+            else 180.0 + 240.0 * scenario.duration_s
+        )
         actions = sorted(
             (t, what)
             for t, what in (
