@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test test-socketcan sim sweep bench lint clean
+.PHONY: demo test test-socketcan test-vm sim sweep bench jitter campaign lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,6 +37,16 @@ test: $(STAMP) lint
 # Only the tests that need a real vcan0 (run inside the VM by .ci/run, or natively on Linux).
 test-socketcan: $(STAMP)
 	$(BIN)/python -m pytest -m socketcan tests/socketcan -rs
+
+# The SocketCAN stage of CI: one qemu VM boot with vcan0 (needs root the first time).
+test-vm: $(STAMP)
+	python3 scripts/ci_vm_stage.py
+
+jitter: $(STAMP)
+	$(BIN)/hil jitter --out $(OUT)/jitter
+
+campaign: $(STAMP)
+	$(BIN)/hil campaign --out $(OUT)/campaign
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache
