@@ -10,7 +10,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return
     skip = pytest.mark.skip(
         reason="needs SocketCAN with vcan0 up (this kernel has no AF_CAN or no vcan0); "
-        "run 'python3 scripts/vcan_vm.py run -- make test-socketcan' or see README"
+        "run 'make test-vm' (a qemu VM with vcan0) or create vcan0, see README"
     )
     for item in items:
         if "socketcan" in item.keywords:
