@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -170,17 +169,11 @@ def evaluate(sc: FaultScenario, directory: Path, scenario: Any, period_s: float)
     injected = sum(sum(r.get("injected", {}).values()) for r in fault_reports if r)
     injected += sum((pres or {}).get("plant_faults", {}).get("injected", {}).values())
     injected += sum(1 for t in (sc.kill_controller_at, sc.kill_plant_at) if t is not None)
-    onset = min(
-        [
-            ONSET_S,
-            *(
-                r.get("first_injection_s", {}).get(k, math.inf)
-                for r in fault_reports
-                if r
-                for k in r.get("first_injection_s", {})
-            ),
-        ]
-    )
+    # the fault's onset: its first injection if one was recorded (a random loss starts with the
+    # first frame actually lost), else the scheduled time (process kills)
+    firsts = [t for r in fault_reports if r for t in r.get("first_injection_s", {}).values()]
+    firsts += list((pres or {}).get("plant_faults", {}).get("first_t_s", {}).values())
+    onset = min(firsts) if firsts else ONSET_S
     plant_seen = (pres or {}).get("first_seen", {})
     ctrl_seen = dict((cres or {}).get("first_seen", {}))
     if cres:

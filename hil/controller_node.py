@@ -131,7 +131,8 @@ class ControllerNode:
     # ----------------------------------------------------------------- faults
     def _reject(self, reason: str, detail: str) -> None:
         self.counters.add(f"rejected_{reason}")
-        self.first_seen.setdefault(f"rejected_{reason}", max(self.k, 0) * self.period_s)
+        # a rejected frame is (at least) the sample after the last answered one
+        self.first_seen.setdefault(f"rejected_{reason}", (self.k + 1) * self.period_s)
         self.log.event(f"rejected {reason}", detail)
 
     def _fault(self, t_ns: int, reason: str) -> None:
@@ -224,7 +225,7 @@ class ControllerNode:
                 return []
         status = self.supervisor.classify(part.message, part.alive, t_rx_ns)
         if status not in (E2EStatus.OK, E2EStatus.INITIAL):
-            self.first_seen.setdefault(f"e2e_{status.name.lower()}", max(self.k, 0) * self.period_s)
+            self.first_seen.setdefault(f"e2e_{status.name.lower()}", (self.k + 1) * self.period_s)
         if not self.supervisor.usable(status):
             self._reject(
                 f"e2e_{status.name.lower()}" if status not in USABLE else "untrusted",
