@@ -1,0 +1,707 @@
+"""``hil_local``: a fast host-local python-can bus over AF_UNIX datagram sockets.
+
+Every bus instance binds its own datagram socket in a per-channel directory::
+
+    /tmp/hil-can-<uid>/<channel>/<pid>-<random>      (directories mode 0700)
+
+and a frame sent by one node is one datagram to every other socket in that directory, so the
+channel behaves like a CAN bus: everybody else hears every frame, a node does not hear its own
+frames unless ``receive_own_messages=True``, and two channels never hear each other. AF_UNIX
+sockets live in the local file system: the bus is **not reachable from other hosts by
+construction** (unlike ``udp_multicast``, which any host on the LAN can join), and the 0700
+directory keeps other local users out. Use it by configuration::
+
+    can.Bus(interface="hil_local", channel="run-42")      # or CAN_INTERFACE=hil_local
+
+Why not ``udp_multicast``: on the reference VM (2 vCPUs) a 1 kHz ping-pong between two processes
+takes p50 ~295 us over python-can's udp_multicast (msgpack plus IP multicast loopback) and p50
+~68 us over a raw AF_UNIX socket; this bus adds a few microseconds of Python to the raw socket.
+
+Semantics and costs (measured on that VM with ``python -m hil.localbus``, frames of 8 bytes,
+one peer; syscalls are expensive on it, a bare ``sendto`` costs ~5 us):
+
+* ``send``: ~7.5 us per frame and peer (one non-blocking ``sendto`` each, ~2 us of Python);
+  peer bookkeeping adds ~0.3 us (a clock read; every ``rescan_interval_s`` a ``stat`` of the
+  directory and, if it changed, a listing).
+* ``recv`` of a waiting frame: ~8.5 us (``recvmsg`` with the kernel time stamp, unpacking and
+  building the ``can.Message``); when nothing waits, the call blocks in ``select`` (microsecond
+  timeout resolution, unlike ``poll`` and socket timeouts which round up to milliseconds) and
+  never spins.
+* Sends never block on a slow or dead peer: ``MSG_DONTWAIT``; a peer whose queue is full loses
+  that frame (``stats()["dropped_full"]``). A positive ``send(msg, timeout)`` waits up to
+  ``timeout`` seconds for room instead (python-can's meaning of the send timeout), then drops and
+  raises :class:`can.CanOperationError`; ``timeout=None`` (the default) never waits, on purpose,
+  where python-can's ``BusABC`` says it blocks: a loop must not stall on another node.
+* The receive queue of an AF_UNIX datagram socket holds ``net.unix.max_dgram_qlen`` + 1 datagrams
+  (11 with Linux's default of 10) whatever their size; a receiver that stalls for longer than that
+  many frames loses the newest ones (counted at the senders).
+* A peer that died (its socket file is stale: ``ECONNREFUSED``) is dropped and its file removed;
+  a peer that shut down (``ENOENT``) is dropped.
+* Peers: the directory is scanned at start (after binding) and every node already there gets an
+  empty "join" datagram at once, so it knows the newcomer before its first frame; any unknown
+  sender seen by ``recv`` is added; ``send`` re-lists the directory when its mtime changed,
+  looked at no more often than every ``rescan_interval_s`` (default 0.05 s).
+
+Wire format of one datagram: the header ``<BBBxId`` (16 bytes: version, flags, DLC, pad,
+arbitration id, the sender's ``time.time()`` as float seconds) then the data bytes. Flags: 0x01
+extended id, 0x02 remote, 0x04 error frame, 0x08 FD, 0x10 bit-rate switch, 0x20 error state
+indicator, 0x80 control (join, no frame). A malformed datagram (other version, wrong length, bad
+DLC or id) is counted (``stats()["dropped_malformed"]``) and dropped, never raised.
+
+Time stamps: ``Message.timestamp`` is the kernel's time stamp of the datagram (``SO_TIMESTAMPNS``,
+CLOCK_REALTIME, epoch seconds like every python-can interface). For AF_UNIX the kernel takes it
+when the datagram is queued at the receiver, i.e. the instant the frame "arrived on the bus" for
+this node, independent of when the application reads it; it costs ~0.5 us per frame. Where the
+kernel gives no stamp (checked once at start with a socket pair) the sender's ``time.time()`` from
+the header is used; ``timestamp_source`` says which.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import re
+import secrets
+import select
+import socket
+import stat
+import struct
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+from can import BusABC, CanProtocol, Message
+from can.typechecking import AutoDetectedConfig
+
+VERSION = 1
+HEADER = struct.Struct("<BBBxId")  # version, flags, dlc, pad, arbitration id, sender time.time()
+HEADER_SIZE = HEADER.size
+MAX_DATAGRAM = HEADER_SIZE + 64
+
+F_EXTENDED = 0x01
+F_REMOTE = 0x02
+F_ERROR = 0x04
+F_FD = 0x08
+F_BRS = 0x10
+F_ESI = 0x20
+F_CONTROL = 0x80
+_KNOWN_FLAGS = F_EXTENDED | F_REMOTE | F_ERROR | F_FD | F_BRS | F_ESI | F_CONTROL
+
+CTRL_JOIN = 1
+
+
+def _flag_table() -> tuple[tuple[bool, bool, bool, bool, bool, bool, int] | None, ...]:
+    """Per flags byte: (extended, remote, error, fd, brs, esi, largest id), None if not a frame."""
+    table: list[tuple[bool, bool, bool, bool, bool, bool, int] | None] = []
+    for fl in range(256):
+        remote, fd = bool(fl & F_REMOTE), bool(fl & F_FD)
+        if (
+            fl & ~_KNOWN_FLAGS
+            or fl & F_CONTROL
+            or (remote and fd)
+            or (fl & (F_BRS | F_ESI) and not fd)
+        ):
+            table.append(None)
+            continue
+        ext = bool(fl & F_EXTENDED)
+        table.append(
+            (
+                ext,
+                remote,
+                bool(fl & F_ERROR),
+                fd,
+                bool(fl & F_BRS),
+                bool(fl & F_ESI),
+                0x1FFFFFFF if ext else 0x7FF,
+            )
+        )
+    return tuple(table)
+
+
+_FLAGS = _flag_table()
+
+FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
+DEFAULT_CHANNEL = "default"
+SUN_PATH_MAX = 107  # bytes of sun_path without the terminating NUL (Linux: 108)
+
+# SO_TIMESTAMPNS: Python 3.11's socket module lacks the constant; 35 on Linux (asm-generic, x86,
+# arm). Other platforms: no kernel stamp, the sender's stamp is used.
+SO_TIMESTAMPNS: int | None = getattr(
+    socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None
+)
+_TIMESPEC = struct.Struct("@ll")
+
+# plain ints: the socket module's MsgFlag members are enum objects, and ``flags & MSG_TRUNC``
+# on one costs ~1.3 us in Python 3.11
+MSG_DONTWAIT = int(socket.MSG_DONTWAIT)
+MSG_TRUNC = int(socket.MSG_TRUNC)
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,47}")
+_SOCKET_NAME = re.compile(r"\d+-[0-9a-f]{8}")
+
+
+def base_dir() -> Path:
+    """The directory of all channels of this user: ``HIL_LOCAL_DIR`` or /tmp/hil-can-<uid>."""
+    env = os.environ.get("HIL_LOCAL_DIR")
+    return Path(env) if env else Path("/tmp") / f"hil-can-{os.getuid()}"
+
+
+def channel_dirname(channel: str) -> str:
+    """The directory name of a channel: the name itself if short and plain, else a hash.
+
+    Plain names start with a letter or digit and use ``A-Z a-z 0-9 . _ -``, at most 48 of them.
+    Others get ``<prefix>~<sha256>``; ``~`` is not a plain character, so the two kinds of names
+    can never collide.
+    """
+    if _SAFE_NAME.fullmatch(channel):
+        return channel
+    digest = hashlib.sha256(channel.encode("utf-8", "surrogatepass")).hexdigest()[:24]
+    prefix = re.sub(r"[^A-Za-z0-9._-]", "_", channel)[:16]
+    return f"{prefix}~{digest}"
+
+
+def _channel_name(channel: Any) -> str:
+    if channel is None:
+        return DEFAULT_CHANNEL
+    if isinstance(channel, bool) or not isinstance(channel, str | int):
+        raise can.CanInitializationError(
+            f"hil_local channel must be a string (or an int), got {type(channel).__name__}; "
+            "pass channel='<name>', e.g. channel='run-42'"
+        )
+    name = str(channel)
+    if not name.strip() or any(ord(c) < 32 or ord(c) == 127 for c in name):
+        raise can.CanInitializationError(
+            f"hil_local channel name {name!r} is unusable (empty or control characters); "
+            "use letters, digits, '.', '_' and '-', e.g. channel='run-42'"
+        )
+    return name
+
+
+def _ensure_private_dir(path: Path, what: str) -> None:
+    """Create ``path`` with mode 0700 or check that the existing one is ours and private."""
+    try:
+        path.mkdir(mode=0o700, parents=False, exist_ok=True)
+        st = path.lstat()
+    except FileNotFoundError as exc:
+        raise can.CanInitializationError(
+            f"cannot create the hil_local {what} {path}: its parent does not exist; "
+            "set HIL_LOCAL_DIR or socket_dir= to an existing writable directory"
+        ) from exc
+    except OSError as exc:
+        raise can.CanInitializationError(
+            f"cannot create the hil_local {what} {path}: {exc}; "
+            "set HIL_LOCAL_DIR or socket_dir= to a writable directory of yours"
+        ) from exc
+    if not stat.S_ISDIR(st.st_mode):
+        raise can.CanInitializationError(
+            f"hil_local {what} {path} exists but is not a directory (a symlink or file?); "
+            "remove it or set HIL_LOCAL_DIR / socket_dir= elsewhere"
+        )
+    if st.st_uid != os.getuid():
+        raise can.CanInitializationError(
+            f"hil_local {what} {path} belongs to uid {st.st_uid}, not to you ({os.getuid()}); "
+            "someone else created it: remove it or set HIL_LOCAL_DIR / socket_dir= elsewhere"
+        )
+    if st.st_mode & 0o077:
+        try:
+            path.chmod(0o700)
+        except OSError as exc:
+            raise can.CanInitializationError(
+                f"hil_local {what} {path} is accessible to others (mode "
+                f"{stat.S_IMODE(st.st_mode):o}) and cannot be made private: {exc}"
+            ) from exc
+
+
+def kernel_timestamps_work() -> bool:
+    """True where the kernel stamps AF_UNIX datagrams (SO_TIMESTAMPNS); probed on a socket pair."""
+    if SO_TIMESTAMPNS is None or not hasattr(socket, "CMSG_SPACE"):
+        return False
+    try:
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    except OSError:
+        return False
+    with a, b:
+        try:
+            b.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            before = time.time()
+            a.send(b"probe")
+            _, anc, _, _ = b.recvmsg(16, socket.CMSG_SPACE(_TIMESPEC.size), MSG_DONTWAIT)
+        except OSError:
+            return False
+        for level, kind, data in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+                sec, nsec = _TIMESPEC.unpack_from(data)
+                return abs(sec + nsec * 1e-9 - before) < 5.0
+    return False
+
+
+def max_dgram_qlen() -> int | None:
+    """Linux's limit of queued datagrams per AF_UNIX socket (the queue holds one more)."""
+    try:
+        return int(Path("/proc/sys/net/unix/max_dgram_qlen").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class LocalBus(BusABC):
+    """A CAN channel shared by the processes of one host through AF_UNIX datagram sockets.
+
+    :param channel: the channel name; nodes on the same name hear each other, nobody else.
+    :param receive_own_messages: also deliver this node's own frames to itself (``is_rx=False``).
+    :param bitrate: nominal bit rate, reported only (the bus is virtual and not rate limited).
+    :param fd: accept and send CAN FD frames (up to 64 bytes); classic CAN otherwise.
+    :param socket_dir: directory of the channel directories (default :func:`base_dir`).
+    :param rescan_interval_s: how often ``send`` looks at the directory for new peers.
+    :param can_filters: python-can receive filters (applied in software by ``BusABC``).
+    """
+
+    def __init__(
+        self,
+        channel: Any = DEFAULT_CHANNEL,
+        receive_own_messages: bool = False,
+        bitrate: int | None = None,
+        fd: bool = False,
+        socket_dir: str | os.PathLike[str] | None = None,
+        rescan_interval_s: float = 0.05,
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: Any,
+    ) -> None:
+        name = _channel_name(channel)
+        self.channel = name
+        self.receive_own_messages = bool(receive_own_messages)
+        self.bitrate = int(bitrate) if bitrate else None
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd = bool(fd)
+        self.rescan_interval_s = float(rescan_interval_s)
+        root = Path(socket_dir) if socket_dir is not None else base_dir()
+        self.directory = root / channel_dirname(name)
+        self._sock: socket.socket | None = None
+        self.path = ""
+        # counters (stats())
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.dropped_full = 0  # deliveries lost: a peer's queue was full
+        self.dropped_malformed = 0  # datagrams received that were not a valid frame
+        self.dropped_fd = 0  # FD frames received on a classic bus
+        self.peers_lost = 0  # peers dropped: socket gone (shut down) or stale (died)
+        self.stale_removed = 0  # stale socket files of dead processes removed
+        self.send_errors = 0  # other per-peer send failures (peer dropped)
+
+        if len(os.fsencode(self.directory)) + 18 > SUN_PATH_MAX:
+            raise can.CanInitializationError(
+                f"hil_local socket paths under {self.directory} would exceed the {SUN_PATH_MAX}-byte "
+                "AF_UNIX limit; set HIL_LOCAL_DIR or socket_dir= to a shorter directory"
+            )
+        _ensure_private_dir(root, "socket directory")
+        self._bind()
+        assert self._sock is not None
+        sock = self._sock
+        self.timestamp_source: str = "sender time.time()"
+        self._anc_size: int = 0
+        if kernel_timestamps_work() and SO_TIMESTAMPNS is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self._anc_size = socket.CMSG_SPACE(_TIMESPEC.size)
+                self.timestamp_source = "kernel SO_TIMESTAMPNS"
+            except OSError:
+                pass
+        self._fileno: int = sock.fileno()
+        self._rlist: list[int] = [self._fileno]
+        self._sendto: Callable[..., int] = sock.sendto
+        self._recvmsg: Callable[..., tuple[bytes, list[Any], int, Any]] = sock.recvmsg
+        self._peers: list[str] = []
+        self._peer_set: set[str] = set()
+        self._waiters: dict[str, socket.socket] = {}  # connected sockets to wait for room
+        self._dir_mtime_ns: int = -1
+        self._next_scan: float = 0.0
+        self._closed: bool = False
+        self.channel_info = f"hil_local channel {name!r} ({self.directory})" + (
+            f", nominal {self.bitrate} bit/s" if self.bitrate else ""
+        )
+        try:
+            self._rescan()
+            join = HEADER.pack(VERSION, F_CONTROL, 0, CTRL_JOIN, time.time())
+            self._deliver(join, None)
+        except BaseException:
+            self._close_socket()
+            raise
+        super().__init__(channel=name, can_filters=can_filters, **kwargs)
+
+    # ------------------------------------------------------------------ setup and teardown
+    def _bind(self) -> None:
+        for attempt in range(5):
+            _ensure_private_dir(self.directory, "channel directory")
+            path = self.directory / f"{os.getpid()}-{secrets.token_hex(4)}"
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            try:
+                sock.bind(str(path))
+            except FileNotFoundError:
+                sock.close()  # the directory was removed by a node shutting down: again
+                if attempt == 4:
+                    raise can.CanInitializationError(
+                        f"hil_local channel directory {self.directory} keeps disappearing"
+                    ) from None
+                continue
+            except OSError as exc:
+                sock.close()
+                raise can.CanInitializationError(
+                    f"cannot bind the hil_local socket {path}: {exc}; "
+                    "set HIL_LOCAL_DIR or socket_dir= to a writable directory of yours"
+                ) from exc
+            self._sock = sock
+            self.path = str(path)
+            return
+
+    def _close_socket(self) -> None:
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            self._sock = None
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)
+        for w in self._waiters.values():
+            w.close()
+        self._waiters.clear()
+        with contextlib.suppress(OSError):
+            os.rmdir(self.directory)  # only when empty: the last node of the channel
+
+    def shutdown(self) -> None:
+        """Close and unlink this node's socket; remove the channel directory if it is empty."""
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        self._close_socket()
+
+    def fileno(self) -> int:
+        """The socket's file descriptor (readable when a datagram waits), for ``can.Notifier``."""
+        return self._fileno if not self._closed else -1
+
+    # ------------------------------------------------------------------ peers
+    def _rescan(self) -> None:
+        """List the channel directory: add new peers, forget those whose file is gone."""
+        try:
+            self._dir_mtime_ns = os.stat(self.directory).st_mtime_ns
+            names = [e.name for e in os.scandir(self.directory)]
+        except OSError:
+            return
+        base = str(self.directory)
+        found = {
+            f"{base}/{n}" for n in names if _SOCKET_NAME.fullmatch(n) and f"{base}/{n}" != self.path
+        }
+        if found != self._peer_set:
+            for gone in self._peer_set - found:
+                self._forget(gone)
+            self._peer_set = found
+            self._peers = sorted(found)
+
+    def _maybe_rescan(self, now: float) -> None:
+        self._next_scan = now + self.rescan_interval_s
+        try:
+            mtime = os.stat(self.directory).st_mtime_ns
+        except OSError:
+            return
+        if mtime != self._dir_mtime_ns:
+            self._rescan()
+
+    def _add_peer(self, addr: str) -> None:
+        head, _, tail = addr.rpartition("/")
+        if head != str(self.directory) or not _SOCKET_NAME.fullmatch(tail) or addr == self.path:
+            return  # not a node of this channel (e.g. a test writing raw datagrams)
+        self._peer_set.add(addr)
+        self._peers = sorted(self._peer_set)
+
+    def _forget(self, addr: str) -> None:
+        w = self._waiters.pop(addr, None)
+        if w is not None:
+            w.close()
+
+    def _drop_peer(self, addr: str, stale: bool) -> None:
+        self._peer_set.discard(addr)
+        self._peers = sorted(self._peer_set)
+        self._forget(addr)
+        self.peers_lost += 1
+        if stale:
+            try:
+                if stat.S_ISSOCK(os.lstat(addr).st_mode):
+                    os.unlink(addr)
+                    self.stale_removed += 1
+            except OSError:
+                pass
+
+    @property
+    def peers(self) -> list[str]:
+        """Socket paths of the other nodes this node currently sends to."""
+        return list(self._peers)
+
+    # ------------------------------------------------------------------ send
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Deliver ``msg`` to every other node of the channel; never waits unless ``timeout > 0``.
+
+        :raises can.CanOperationError: the bus is shut down, the frame is invalid, or (only with
+            a positive ``timeout``) some peer's queue stayed full for ``timeout`` seconds.
+        """
+        if self._closed:
+            raise can.CanOperationError("hil_local bus is shut down")
+        now = time.monotonic()
+        if now >= self._next_scan:
+            self._maybe_rescan(now)
+        arb = msg.arbitration_id
+        ext = msg.is_extended_id
+        remote = msg.is_remote_frame
+        fd = msg.is_fd
+        data = b"" if remote else msg.data
+        n = msg.dlc if remote else len(data)
+        if arb < 0 or arb > (0x1FFFFFFF if ext else 0x7FF):
+            raise can.CanOperationError(
+                f"arbitration id 0x{arb:X} out of range for a {'29' if ext else '11'}-bit id"
+            )
+        if fd:
+            if not self._fd:
+                raise can.CanOperationError("CAN FD frame on a classic hil_local bus (fd=False)")
+            if n not in FD_LENGTHS or remote:
+                raise can.CanOperationError(f"invalid CAN FD frame (length {n}, remote {remote})")
+        elif n > 8 or n < 0:
+            raise can.CanOperationError(f"classic CAN frame with {n} bytes (max 8)")
+        flags = (
+            ext
+            | remote << 1
+            | msg.is_error_frame << 2
+            | fd << 3
+            | msg.bitrate_switch << 4
+            | msg.error_state_indicator << 5
+        )
+        datagram = HEADER.pack(VERSION, flags, n, arb, time.time()) + data
+        self._deliver(datagram, timeout)
+        self.frames_sent += 1
+
+    def _deliver(self, datagram: bytes, timeout: float | None) -> None:
+        sendto = self._sendto
+        full: list[str] = []
+        for peer in self._peers:
+            try:
+                sendto(datagram, MSG_DONTWAIT, peer)
+            except BlockingIOError:
+                full.append(peer)
+            except ConnectionRefusedError:
+                self._drop_peer(peer, stale=True)  # the file is there, nobody listens: it died
+            except FileNotFoundError:
+                self._drop_peer(peer, stale=False)  # shut down and unlinked
+            except OSError:
+                self.send_errors += 1
+                self._drop_peer(peer, stale=False)
+        if self.receive_own_messages and not datagram[1] & F_CONTROL:
+            try:
+                sendto(datagram, MSG_DONTWAIT, self.path)
+            except BlockingIOError:
+                full.append(self.path)
+        if full:
+            if timeout is not None and timeout > 0:
+                full = self._wait_and_resend(datagram, full, time.monotonic() + timeout)
+            if full and not datagram[1] & F_CONTROL:
+                self.dropped_full += len(full)
+                if timeout is not None and timeout > 0:
+                    raise can.CanOperationError(
+                        f"hil_local: {len(full)} peer(s) kept a full queue for {timeout} s; "
+                        "frame dropped for them"
+                    )
+
+    def _wait_and_resend(self, datagram: bytes, full: list[str], deadline: float) -> list[str]:
+        """Wait (in the kernel) for room in each full peer's queue, then send again."""
+        left: list[str] = []
+        for peer in full:
+            while True:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    left.append(peer)
+                    break
+                w = self._waiters.get(peer)
+                if w is None:
+                    w = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+                    try:
+                        w.connect(peer)  # poll() on a connected socket sees the peer's queue
+                    except OSError:
+                        w.close()
+                        break  # gone meanwhile; the next send finds out
+                    self._waiters[peer] = w
+                select.select([], [w], [], remaining)
+                try:
+                    self._sendto(datagram, MSG_DONTWAIT, peer)
+                    break
+                except BlockingIOError:
+                    continue
+                except OSError:
+                    self._drop_peer(peer, stale=False)
+                    break
+        return left
+
+    # ------------------------------------------------------------------ receive
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError("hil_local bus is shut down")
+        recvmsg = self._recvmsg
+        anc_size = self._anc_size
+        deadline = None
+        while True:
+            try:
+                raw, anc, flags, addr = recvmsg(MAX_DATAGRAM + 1, anc_size, MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout is None:
+                    select.select(self._rlist, [], [])
+                    continue
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                    remaining = timeout
+                else:
+                    remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None, False
+                if not select.select(self._rlist, [], [], remaining)[0]:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
+            if addr and addr not in self._peer_set and isinstance(addr, str):
+                self._add_peer(addr)
+            msg = self._decode(raw, anc, flags, addr)
+            if msg is not None:
+                self.frames_received += 1
+                return msg, False
+
+    def _decode(self, raw: bytes, anc: list[Any], flags: int, addr: Any) -> Message | None:
+        """The message in a datagram, or None (counted) for a control or malformed datagram."""
+        size = len(raw)
+        if size < HEADER_SIZE or flags & MSG_TRUNC:
+            self.dropped_malformed += 1
+            return None
+        version, fl, dlc, arb, ts = HEADER.unpack_from(raw)
+        info = _FLAGS[fl]
+        n = size - HEADER_SIZE
+        if info is None or version != VERSION:
+            if fl != F_CONTROL or version != VERSION or n or dlc:
+                self.dropped_malformed += 1
+            return None  # a join: its sender was added as a peer by the caller
+        ext, remote, error, fd, brs, esi, id_max = info
+        if arb > id_max or (
+            (n or dlc > 8)
+            if remote
+            else (n != dlc or (dlc > 8 and (not fd or n not in FD_LENGTHS)))
+        ):
+            self.dropped_malformed += 1
+            return None
+        if fd and not self._fd:
+            self.dropped_fd += 1
+            return None
+        if anc:
+            try:
+                sec, nsec = _TIMESPEC.unpack_from(anc[0][2])
+                ts = sec + nsec * 1e-9
+            except struct.error:
+                pass  # keep the sender's stamp
+        # positional: Message(timestamp, arbitration_id, is_extended_id, is_remote_frame,
+        # is_error_frame, channel, dlc, data, is_fd, is_rx, bitrate_switch, error_state_indicator)
+        return Message(
+            ts,
+            arb,
+            ext,
+            remote,
+            error,
+            self.channel,
+            dlc,
+            bytearray(raw[HEADER_SIZE:]),
+            fd,
+            addr != self.path,
+            brs,
+            esi,
+        )
+
+    # ------------------------------------------------------------------ introspection
+    def stats(self) -> dict[str, Any]:
+        """Counters and conditions of this node."""
+        return {
+            "channel": self.channel,
+            "path": self.path,
+            "peers": len(self._peers),
+            "frames_sent": self.frames_sent,
+            "frames_received": self.frames_received,
+            "dropped_full": self.dropped_full,
+            "dropped_malformed": self.dropped_malformed,
+            "dropped_fd": self.dropped_fd,
+            "peers_lost": self.peers_lost,
+            "stale_removed": self.stale_removed,
+            "send_errors": self.send_errors,
+            "timestamp_source": self.timestamp_source,
+            "max_dgram_qlen": max_dgram_qlen(),
+        }
+
+    @staticmethod
+    def _detect_available_configs() -> list[AutoDetectedConfig]:
+        """Channels with plain names that have nodes now, plus one unused channel."""
+        configs: list[AutoDetectedConfig] = []
+        root = base_dir()
+        with contextlib.suppress(OSError):
+            for entry in os.scandir(root):
+                if entry.is_dir(follow_symlinks=False) and _SAFE_NAME.fullmatch(entry.name):
+                    configs.append({"interface": "hil_local", "channel": entry.name})
+        configs.append({"interface": "hil_local", "channel": f"hil-{secrets.token_hex(4)}"})
+        return configs
+
+
+def _bench(frames: int = 20000) -> None:
+    """Per-frame cost of send and recv on one host (two buses in this process)."""
+    channel = f"bench-{os.getpid()}-{secrets.token_hex(3)}"
+    a = LocalBus(channel)
+    b = LocalBus(channel)
+    msg = Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False)
+    raw_a = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        for label in ("send", "recv", "raw sendto", "raw recvmsg"):
+            best = float("inf")
+            for _ in range(5):
+                t_total = 0
+                for _ in range(frames // 10):
+                    if label == "send":
+                        t0 = time.perf_counter_ns()
+                        for _ in range(10):
+                            a.send(msg)
+                        t_total += time.perf_counter_ns() - t0
+                        for _ in range(10):
+                            b.recv(0)
+                    elif label == "recv":
+                        for _ in range(10):
+                            a.send(msg)
+                        t0 = time.perf_counter_ns()
+                        for _ in range(10):
+                            b.recv(0)
+                        t_total += time.perf_counter_ns() - t0
+                    elif label == "raw sendto":
+                        d = bytes(24)
+                        t0 = time.perf_counter_ns()
+                        for _ in range(10):
+                            raw_a.sendto(d, MSG_DONTWAIT, b.path)
+                        t_total += time.perf_counter_ns() - t0
+                        for _ in range(10):
+                            b.recv(0)
+                    else:
+                        for _ in range(10):
+                            a.send(msg)
+                        assert b._sock is not None
+                        t0 = time.perf_counter_ns()
+                        for _ in range(10):
+                            b._sock.recvmsg(MAX_DATAGRAM + 1, b._anc_size, MSG_DONTWAIT)
+                        t_total += time.perf_counter_ns() - t0
+                best = min(best, t_total / frames / 1e3)
+            print(f"{label:<12} {best:6.2f} us/frame (best of 5 x {frames})")
+        print("stats", b.stats())
+    finally:
+        raw_a.close()
+        a.shutdown()
+        b.shutdown()
+
+
+if __name__ == "__main__":
+    _bench()
