@@ -4,14 +4,22 @@ Resolution order for the interface and channel, as python-can's own tools do:
 command-line options, then ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``/``CAN_CONFIG``,
 then python-can config files (``~/.canrc``, ``~/can.conf``, ``/etc/can.conf`` or ``--can-config``).
 If none names an interface, the default is ``socketcan`` on ``vcan0`` where the kernel has
-SocketCAN and the interface exists, otherwise ``udp_multicast`` (which works across processes on
-one host); the choice and its reason are reported.
+SocketCAN and the interface exists, otherwise ``hil_local`` (:mod:`hil.localbus`) on a channel of
+the run's own; the choice and its reason are reported.
+
+``hil_local`` is host-local by construction (AF_UNIX sockets in a private directory: no other
+host can reach it) and fast (1 kHz ping-pong between two processes p50 ~70 us on the reference
+VM). ``udp_multicast`` (``--interface udp_multicast``) also works across processes, but it is IP
+multicast: any host on the LAN can join the group and hear or inject frames, and it is ~4x slower
+(p50 ~295 us). That is why ``hil_local`` is the default and ``udp_multicast`` is opt-in; chosen
+explicitly it still gets a port of the run's own.
 """
 
 from __future__ import annotations
 
 import os
 import random
+import secrets
 import socket
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -26,6 +34,12 @@ from hil.errors import BusError, ParameterError
 
 UDP_GROUP = "239.74.163.2"  # python-can's default IPv4 group for udp_multicast
 VCAN = "vcan0"
+LOCAL = "hil_local"  # hil.localbus.LocalBus, entry point can.interface
+
+
+def new_run_channel() -> str:
+    """A hil_local channel of a run's own (``hil-<pid>-<random>``), so two runs never meet."""
+    return f"hil-{os.getpid()}-{secrets.token_hex(4)}"
 
 
 def socketcan_available(channel: str = VCAN) -> bool:
@@ -107,8 +121,15 @@ def resolve_bus_config(
     config_file: str | None = None,
     kwargs: Mapping[str, Any] | None = None,
     udp_port: int | None = None,
+    run_channel: str | None = None,
 ) -> BusConfig:
-    """Decide the bus following python-can's conventions (see the module docstring)."""
+    """Decide the bus following python-can's conventions (see the module docstring).
+
+    ``udp_port`` is the run's own port, used if udp_multicast is chosen without one;
+    ``run_channel`` the run's own hil_local channel, used if hil_local is chosen (by default or
+    explicitly) without a channel: when None a new unique one is made, so resolve once per run
+    and hand the result to every process (``BusConfig.as_args()``).
+    """
     given: dict[str, Any] = dict(kwargs or {})
     if interface:
         given["interface"] = interface
@@ -141,6 +162,8 @@ def resolve_bus_config(
             chan = chan or UDP_GROUP
             if "port" not in cfg and udp_port is not None:
                 cfg["port"] = udp_port
+        elif iface == LOCAL:
+            chan = chan or run_channel or new_run_channel()
         return BusConfig(iface, None if chan is None else str(chan), rate, cfg, f"from {source}")
     rate = int(bitrate or 1_000_000)
     if socketcan_available(channel or VCAN):
@@ -151,16 +174,18 @@ def resolve_bus_config(
             dict(kwargs or {}),
             "default: the kernel has SocketCAN and the interface exists",
         )
-    extra = dict(kwargs or {})
-    if udp_port is not None:
-        extra.setdefault("port", udp_port)
     why = (
         "default: no SocketCAN here"
         if not hasattr(socket, "AF_CAN") or not _af_can_works()
         else f"default: SocketCAN works but {channel or VCAN} does not exist"
     )
     return BusConfig(
-        "udp_multicast", channel or UDP_GROUP, rate, extra, why + ", using udp_multicast"
+        LOCAL,
+        channel or run_channel or new_run_channel(),
+        rate,
+        dict(kwargs or {}),
+        why + ", using hil_local (host-local AF_UNIX sockets, a channel of the run's own; "
+        "--interface udp_multicast for a bus other hosts can reach)",
     )
 
 
@@ -215,15 +240,18 @@ def add_bus_options(p: Any) -> None:
         "-i",
         "--interface",
         default=os.environ.get("HIL_INTERFACE"),
-        help="python-can interface: socketcan, udp_multicast, virtual, pcan, kvaser, ... "
-        "(default: CAN_INTERFACE or config file, else socketcan on vcan0 where it "
-        "exists, else udp_multicast)",
+        help="python-can interface: socketcan, hil_local, udp_multicast, virtual, pcan, kvaser, "
+        "... (default: CAN_INTERFACE or config file, else socketcan on vcan0 where it exists, "
+        "else hil_local). hil_local is host-local (AF_UNIX sockets, nobody else can reach it) "
+        "and fast; udp_multicast is IP multicast, reachable from other hosts on the LAN, "
+        "which is why it is not the default",
     )
     g.add_argument(
         "-c",
         "--channel",
         default=None,
-        help="channel: vcan0/can0 for socketcan, a multicast group for udp_multicast",
+        help="channel: vcan0/can0 for socketcan, a name for hil_local (default: one of the "
+        "run's own), a multicast group for udp_multicast",
     )
     g.add_argument(
         "-b",
