@@ -16,22 +16,27 @@ chattering: at the default 1 kHz a sign() law would jump s by k1*T = 0.5 m/s^2 p
 phi = 2 k1 T_ref with T_ref = 1 ms puts the in-layer pole at k1/phi = 500 1/s, which a 1 kHz loop
 still resolves (|1 - 500 T| = 0.5). phi is fixed, not rate dependent, so that every rate runs the
 same controller.
+
+The equations are compiled once in :mod:`controller.kernels`; the classes here hold the settings,
+matrices and state arrays built at set-up and call the kernels once per sample. The registry
+:data:`CONTROLLERS` is the one list of controllers (CLI, ``hil sim`` and the nodes use it).
 """
 
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
-from controller.model_terms import g1_gains, phi2
-from controller.observer import ExtendedStateObserver, ObserverParams
-from controller.supply_pressure import SupplyPressureParams, variable_supply_pressure
-from controller.trajectory import Trajectory
-from plant_emulator.errors import InvalidInput, ParameterError
-from plant_emulator.params import BAR, PlantParams
+import numpy as np
+from numpy.typing import NDArray
 
-CONTROLLER_NAMES = ("pid", "smc", "ofc", "ofdc", "ofdesc")
+from controller import kernels
+from controller.observer import ExtendedStateObserver, ObserverParams
+from controller.supply_pressure import SupplyPressureParams
+from controller.trajectory import Trajectory, reference_kernel, trajectory_array
+from plant_emulator.errors import InvalidInput, ParameterError
+from plant_emulator.hydraulics import params_array
+from plant_emulator.params import BAR, PlantParams
 
 
 def _finite_positive(obj: object, *names: str) -> None:
@@ -86,10 +91,17 @@ class ControllerConfig:
     supply: SupplyPressureParams = field(default_factory=SupplyPressureParams)
 
 
-class Controller(ABC):
-    """A discrete-time position controller: ``step(t_s, position_m) -> (u1_v, u2_v)``."""
+class Controller:
+    """A discrete-time position controller: ``step(t_s, position_m) -> (u1_v, u2_v)``.
+
+    The compiled state lives in arrays: ``step`` is one kernel call (the reference included for
+    the built-in trajectories), so the per-sample cost is microseconds and allocation-free.
+    """
 
     name: str = ""
+    kind: int = -1
+    use_ndo = False
+    variable_pressure = False
 
     def __init__(self, config: ControllerConfig, trajectory: Trajectory, period_s: float) -> None:
         if not (math.isfinite(period_s) and period_s > 0.0):
@@ -98,176 +110,138 @@ class Controller(ABC):
         self.model = config.model
         self.trajectory = trajectory
         self.period_s = period_s
-        self.u1_v = 0.0
-        self.u2_v = self.model.u2_for_pressure_v(config.supply.fixed_pressure_pa)
-        self.error_m = 0.0  # y - yd at the last step
-        self._started = False
+        self._p = params_array(config.model)
+        self._c = settings_array(self, config, period_s)
+        self._o = np.zeros((5, 8))
+        self._s = kernels.new_state()
+        self._traj = trajectory_array(trajectory)
+        self.observer: ExtendedStateObserver | None = None
+        if self.kind != kernels.PID:
+            obs_params = ObserverParams(
+                epsilon=config.observer.epsilon,
+                alpha=config.observer.alpha,
+                ndo_lambda_s=config.observer.ndo_lambda_s,
+                use_ndo=self.use_ndo,
+                discretisation=config.observer.discretisation,
+            )
+            self.observer = ExtendedStateObserver(
+                config.model, obs_params, period_s, arrays=(self._c, self._o, self._s)
+            )
+        kernels.reset(self._p, self._c, self._s)
+
+    # state, read through the compiled arrays
+    @property
+    def u1_v(self) -> float:
+        return float(self._s[kernels.S_U1])
+
+    @property
+    def u2_v(self) -> float:
+        return float(self._s[kernels.S_U2])
+
+    @property
+    def supply_pressure_pa(self) -> float:
+        return float(self._s[kernels.S_PS])
+
+    @property
+    def error_m(self) -> float:
+        """y - yd at the last step."""
+        return float(self._s[kernels.S_ERROR])
+
+    @property
+    def started(self) -> bool:
+        return bool(self._s[kernels.S_STARTED])
+
+    @property
+    def arrays(self) -> tuple[NDArray[np.float64], ...]:
+        """(nominal model, settings, observer matrices, state): what the kernels take."""
+        return self._p, self._c, self._o, self._s
 
     def reset(self) -> None:
         """Forget all state; the next step starts afresh."""
-        self._started = False
-        self.u1_v = 0.0
-        self.u2_v = self.model.u2_for_pressure_v(self.config.supply.fixed_pressure_pa)
-        self.error_m = 0.0
+        kernels.reset(self._p, self._c, self._s)
 
-    def _saturate_u1(self, u1: float) -> float:
-        lim = self.model.u1_limit_v
-        if u1 != u1:  # NaN: never actuate it
-            return 0.0
-        return min(max(u1, -lim), lim)
-
-    @abstractmethod
     def step(self, t_s: float, position_m: float) -> tuple[float, float]:
         """One sample: measured position in, (u1_v, u2_v) out.
 
         Raises :class:`InvalidInput` for a non-finite position or time, without touching the
         controller's state (the caller decides on the safe state).
         """
-
-    @staticmethod
-    def _check(t_s: float, position_m: float) -> None:
         if not (math.isfinite(position_m) and math.isfinite(t_s)):
             raise InvalidInput(f"non-finite measurement: t_s={t_s!r}, position_m={position_m!r}")
+        if self._traj is not None:
+            yd, yd1, yd2, yd3 = reference_kernel(self._traj, float(t_s))
+        else:
+            yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
+        u1, u2 = kernels.step(
+            self._p, self._c, self._o, self._s, float(position_m), yd, yd1, yd2, yd3
+        )
+        return float(u1), float(u2)
 
     def estimates(self) -> dict[str, float]:
         """Observer estimates for status frames and plots (empty without an observer)."""
-        return {}
+        if self.observer is None:
+            return {}
+        z = self._s
+        return {
+            "x1_m": float(z[kernels.S_Z]),
+            "x2_mps": float(z[kernels.S_Z + 1]),
+            "x3_mps2": float(z[kernels.S_Z + 2]),
+            "x4_mps3": float(z[kernels.S_Z + 3]),
+            "d1_mps2": float(z[kernels.S_Z + 4]),
+        }
 
     def coast(self, position_m: float, missing: int) -> None:
         """``missing`` samples were lost before the one about to be stepped (``position_m``):
-        carry the controller's state across the gap with the command it last gave.
-        Default: nothing to carry."""
-        return None
+        carry the controller's state across the gap with the command it last gave (PID: the
+        error integral covers the gap; observer-based: the observer is propagated with the
+        position interpolated linearly and the last command held)."""
+        kernels.coast(self._p, self._c, self._o, self._s, float(position_m), int(missing))
+
+
+def settings_array(
+    ctrl: Controller, config: ControllerConfig, period_s: float
+) -> NDArray[np.float64]:
+    """The compiled settings of a controller (layout: controller.kernels.C_*)."""
+    c = np.zeros(kernels.N_C)
+    c[kernels.C_KIND] = ctrl.kind
+    c[kernels.C_PERIOD] = period_s
+    c[kernels.C_USE_NDO] = 1.0 if ctrl.use_ndo else 0.0
+    c[kernels.C_VARIABLE_PRESSURE] = 1.0 if ctrl.variable_pressure else 0.0
+    c[kernels.C_KP] = config.pid.kp_v_per_m
+    c[kernels.C_KI] = config.pid.ki_v_per_m_s
+    c[kernels.C_KD] = config.pid.kd_v_s_per_m
+    c[kernels.C_SMC_K1] = config.smc.k1_mps3
+    c[kernels.C_SMC_C1] = config.smc.c1_per_s2
+    c[kernels.C_SMC_C2] = config.smc.c2_per_s
+    c[kernels.C_SMC_PHI] = config.smc.boundary_layer_mps2
+    c[kernels.C_BS_K1] = config.backstepping.k1
+    c[kernels.C_BS_K2] = config.backstepping.k2
+    c[kernels.C_BS_K3] = config.backstepping.k3
+    c[kernels.C_B_M] = config.model.damping_nspm / config.model.mass_kg
+    c[kernels.C_FIXED_PS] = config.supply.fixed_pressure_pa
+    c[kernels.C_U1_NOMINAL] = config.supply.nominal_u1_v
+    c[kernels.C_MARGIN] = config.supply.margin_pa
+    c[kernels.C_USE_LOAD] = 1.0 if config.supply.use_load_estimate else 0.0
+    c[kernels.C_MAX_RATE] = config.supply.max_rate_pa_per_s
+    return c
 
 
 class Pid(Controller):
     """PID on e = yd - y (m -> V), conditional integration as anti-windup, fixed supply."""
 
     name = "pid"
+    kind = kernels.PID
 
-    def reset(self) -> None:
-        super().reset()
-        self._integral = 0.0
-        self._e_prev = 0.0
-
-    def __init__(self, config: ControllerConfig, trajectory: Trajectory, period_s: float) -> None:
-        super().__init__(config, trajectory, period_s)
-        self._integral = 0.0
-        self._e_prev = 0.0
-
-    def coast(self, position_m: float, missing: int) -> None:
-        """The error integral covers the lost samples too (error held at its last value)."""
-        if self._started and missing > 0:
-            self._integral += self._e_prev * self.period_s * missing
-
-    def step(self, t_s: float, position_m: float) -> tuple[float, float]:
-        self._check(t_s, position_m)
-        g = self.config.pid
-        yd = self.trajectory.reference(t_s)[0]
-        e = yd - position_m
-        self.error_m = -e
-        if not self._started:
-            self._e_prev = e
-            self._started = True
-        derivative = (e - self._e_prev) / self.period_s
-        self._e_prev = e
-        trial_integral = self._integral + e * self.period_s
-        u = g.kp_v_per_m * e + g.ki_v_per_m_s * trial_integral + g.kd_v_s_per_m * derivative
-        u_sat = self._saturate_u1(u)
-        if u == u_sat or (u > u_sat) != (e > 0.0):  # integrate unless it deepens saturation
-            self._integral = trial_integral
-        self.u1_v = u_sat
-        return self.u1_v, self.u2_v
+    @property
+    def _integral(self) -> float:
+        return float(self._s[kernels.S_INTEGRAL])
 
 
-class _ObserverBased(Controller):
-    """Shared plumbing of the ESO-based controllers."""
-
-    def coast(self, position_m: float, missing: int) -> None:
-        """Propagate the observer across the lost samples, the position interpolated linearly
-        (the observer's own first-order hold) and the last command held, so that the next step's
-        update covers one period again."""
-        if not self._started or missing <= 0 or not math.isfinite(position_m):
-            return
-        y0 = self.observer._y_prev
-        total = missing + 1
-        for i in range(1, total):
-            self.observer.update(
-                y0 + (position_m - y0) * i / total, self.u1_v, self.supply_pressure_pa
-            )
-
-    use_ndo = False
-
-    def __init__(self, config: ControllerConfig, trajectory: Trajectory, period_s: float) -> None:
-        super().__init__(config, trajectory, period_s)
-        obs_params = ObserverParams(
-            epsilon=config.observer.epsilon,
-            alpha=config.observer.alpha,
-            ndo_lambda_s=config.observer.ndo_lambda_s,
-            use_ndo=self.use_ndo,
-            discretisation=config.observer.discretisation,
-        )
-        self.observer = ExtendedStateObserver(config.model, obs_params, period_s)
-        self._b_m = config.model.damping_nspm / config.model.mass_kg
-        self.supply_pressure_pa = self.model.supply_pressure_command_pa(self.u2_v)
-
-    def reset(self) -> None:
-        super().reset()
-        self.supply_pressure_pa = self.model.supply_pressure_command_pa(self.u2_v)
-
-    def _observe(self, t_s: float, position_m: float) -> None:
-        self._check(t_s, position_m)
-        if self._started:
-            self.observer.update(position_m, self.u1_v, self.supply_pressure_pa)
-        else:
-            self.observer.reset(position_m)
-            self._started = True
-
-    def _u1_from_numerator(self, numerator: float, ps_pa: float) -> float:
-        z = self.observer.z
-        g1_pos, g1_neg = g1_gains(self.model, z[0], z[2], ps_pa)
-        return self._saturate_u1(numerator / (g1_pos if numerator >= 0.0 else g1_neg))
-
-    def estimates(self) -> dict[str, float]:
-        z = self.observer.z
-        return {
-            "x1_m": z[0],
-            "x2_mps": z[1],
-            "x3_mps2": z[2],
-            "x4_mps3": z[3],
-            "d1_mps2": self.observer.d1,
-        }
-
-
-class Smc(_ObserverBased):
+class Smc(Controller):
     """Sliding mode control on ESO estimates (see the module docstring for the design)."""
 
     name = "smc"
-
-    def step(self, t_s: float, position_m: float) -> tuple[float, float]:
-        self._observe(t_s, position_m)
-        g = self.config.smc
-        yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
-        z = self.observer.z
-        x2, x3, x4 = z[1], z[2], z[3]
-        ps = self.supply_pressure_pa
-        e = position_m - yd
-        self.error_m = e
-        e_dot = x2 - yd1
-        e_ddot = x3 - self._b_m * x2 - yd2
-        s = e_ddot + g.c2_per_s * e_dot + g.c1_per_s2 * e
-        sat = max(-1.0, min(1.0, s / g.boundary_layer_mps2))
-        numerator = (
-            -phi2(self.model, z[0], x2, x3, ps)
-            - x4
-            + self._b_m * (x3 - self._b_m * x2)
-            + yd3
-            - g.c2_per_s * e_ddot
-            - g.c1_per_s2 * e_dot
-            - g.k1_mps3 * sat
-        )
-        self.u1_v = self._u1_from_numerator(numerator, ps)
-        return self.u1_v, self.u2_v
+    kind = kernels.SMC
 
 
 def backstepping_errors(
@@ -281,70 +255,37 @@ def backstepping_errors(
     x2_rate: float,
     d1_rate: float,
 ) -> tuple[float, float, float, float]:
-    """(e2, e3, beta2, beta2c') of paper eqs 36-44 from the estimates; pure.
+    """(e2, e3, beta2, beta2c') of paper eqs 36-44 from the estimates; pure (compiled).
 
     beta2 = (b/m - k1 - k2) x2 - d1 + yd'' + (k1 + k2) yd' - (1 + k1 k2) e1. Its calculable
     derivative (eq 44) goes through yd (d/dt), e1 (with x1' replaced by x2_hat), x2_hat' and
     d1_hat', the latter two the observer's right-hand sides with their innovation terms.
     """
-    k1, k2 = gains.k1, gains.k2
-    yd, yd1, yd2, yd3 = ref
-    e1 = y - yd
-    e2 = x2 - yd1 + k1 * e1
-    beta2 = b_m * x2 - d1 + yd2 - k1 * x2 + k1 * yd1 - e1 - k2 * e2
-    kk = 1.0 + k1 * k2
-    beta2c_dot = yd3 + (k1 + k2) * yd2 - kk * (x2 - yd1) + (b_m - k1 - k2) * x2_rate - d1_rate
-    return e2, x3 - beta2, beta2, beta2c_dot
+    r = kernels.backstepping_errors(
+        gains.k1, gains.k2, b_m, ref[0], ref[1], ref[2], ref[3], y, x2, x3, d1, x2_rate, d1_rate
+    )
+    return float(r[0]), float(r[1]), float(r[2]), float(r[3])
 
 
-class Backstepping(_ObserverBased):
+class Backstepping(Controller):
     """Output-feedback backstepping (paper eqs 36-46): OFC, OFDC, OFDESC."""
 
     name = "ofc"
-    variable_pressure = False
-
-    def step(self, t_s: float, position_m: float) -> tuple[float, float]:
-        self._observe(t_s, position_m)
-        obs = self.observer
-        gains = self.config.backstepping
-        yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
-        z = obs.z
-        x2, x3, x4 = z[1], z[2], z[3]
-        d1 = obs.d1
-        if self.variable_pressure:
-            psd = variable_supply_pressure(self.model, self.config.supply, yd1, yd2, d1)
-            step = self.config.supply.max_rate_pa_per_s * self.period_s / self.model.prv_gain_pa_per_v
-            target = self.model.u2_for_pressure_v(psd)
-            self.u2_v = min(max(target, self.u2_v - step), self.u2_v + step)  # rate limit
-            self.supply_pressure_pa = self.model.supply_pressure_command_pa(self.u2_v)
-        ps = self.supply_pressure_pa
-        self.error_m = position_m - yd
-        e2, e3, _, beta2c_dot = backstepping_errors(
-            gains,
-            self._b_m,
-            (yd, yd1, yd2, yd3),
-            position_m,
-            x2,
-            x3,
-            d1,
-            obs.x2_rate(position_m),
-            obs.d1_rate(position_m),
-        )
-        numerator = -phi2(self.model, z[0], x2, x3, ps) - x4 + beta2c_dot - e2 - gains.k3 * e3
-        self.u1_v = self._u1_from_numerator(numerator, ps)
-        return self.u1_v, self.u2_v
+    kind = kernels.OFC
 
 
 class Ofc(Backstepping):
     """Backstepping + ESO, no NDO."""
 
     name = "ofc"
+    kind = kernels.OFC
 
 
 class Ofdc(Backstepping):
     """Backstepping + ESO + NDO, fixed supply pressure."""
 
     name = "ofdc"
+    kind = kernels.OFDC
     use_ndo = True
 
 
@@ -352,24 +293,27 @@ class Ofdesc(Backstepping):
     """OFDC + variable supply pressure (paper eqs 12-17)."""
 
     name = "ofdesc"
+    kind = kernels.OFDESC
     use_ndo = True
     variable_pressure = True
 
 
-_CLASSES: dict[str, type[Controller]] = {
+#: The one registry of controllers, in the paper's order.
+CONTROLLERS: dict[str, type[Controller]] = {
     "pid": Pid,
     "smc": Smc,
     "ofc": Ofc,
     "ofdc": Ofdc,
     "ofdesc": Ofdesc,
 }
+CONTROLLER_NAMES = tuple(CONTROLLERS)
 
 
 def make_controller(
     name: str, config: ControllerConfig, trajectory: Trajectory, period_s: float
 ) -> Controller:
-    """Build a controller by its (case-insensitive) name."""
-    cls = _CLASSES.get(name.lower())
+    """Build a controller by its (case-insensitive) name; ParameterError for an unknown one."""
+    cls = CONTROLLERS.get(name.lower())
     if cls is None:
         raise ParameterError(
             f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}"
@@ -379,6 +323,7 @@ def make_controller(
 
 __all__ = [
     "BAR",
+    "CONTROLLERS",
     "CONTROLLER_NAMES",
     "Backstepping",
     "BacksteppingGains",

@@ -20,19 +20,25 @@ the remaining nonlinear terms, g1 u1 and phi2 - (-g2(0) x2), are held over the s
 smooth and slow against T). Every mode of the linear part then maps to |exp(lambda T)| < 1 at any
 rate, except the structural zero mode of (x3, d1), which stays at exactly 1 as in continuous time.
 :func:`spectral_radii` gives the figures used in the report.
+
+The set-up (matrix exponential) runs once in numpy; the per-sample update is compiled
+(:func:`controller.kernels.observer_update`), and :class:`ExtendedStateObserver` is its API.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from controller import kernels
 from controller.linalg import expm, spectral_radius
-from controller.model_terms import g1_gains, g2_g3, phi2
+from controller.model_terms import g2_g3
 from plant_emulator.errors import ParameterError
+from plant_emulator.hydraulics import params_array
 from plant_emulator.params import PlantParams
 
 DISCRETISATIONS = ("exact", "euler")
@@ -104,94 +110,116 @@ def discrete_matrices(
     return phi, big[:n, n], big[:n, n + 1] / period_s, big[:n, n + 2]
 
 
+def observer_matrices(
+    model: PlantParams, params: ObserverParams, period_s: float
+) -> tuple[NDArray[np.float64], float]:
+    """The (5, 8) matrix the compiled update takes, and the g2 held inside its linear part.
+
+    Row i is (Phi[i, 0:5], G_y[i], G_slope[i], G_f[i]); without the NDO the d1 row and column
+    are zero, so d1 stays exactly 0.
+    """
+    g2_nominal = g2_g3(model, 0.0)[0] if params.discretisation == "exact" else 0.0
+    f, ly = linear_part(model, params, g2_nominal)
+    n = f.shape[0]
+    if params.discretisation == "exact":
+        phi, gy, gs, gf = discrete_matrices(f, ly, period_s)
+    else:  # forward Euler, for comparison with the paper's continuous design
+        phi = np.eye(n) + period_s * f
+        gy, gs, gf = period_s * ly, np.zeros(n), np.zeros(n)
+        gf[2] = period_s
+    o = np.zeros((5, 8))
+    o[:n, :n] = phi
+    o[:n, 5] = gy
+    o[:n, 6] = gs
+    o[:n, 7] = gf
+    return o, g2_nominal
+
+
+def fill_observer_settings(
+    c: NDArray[np.float64], model: PlantParams, params: ObserverParams, g2_nominal: float
+) -> None:
+    """The observer's entries of a controller settings array (see controller.kernels)."""
+    l1, l2, l3, l4 = params.gains
+    c[kernels.C_L1], c[kernels.C_L2], c[kernels.C_L3], c[kernels.C_L4] = l1, l2, l3, l4
+    c[kernels.C_LAMBDA] = params.ndo_lambda_s
+    c[kernels.C_USE_NDO] = 1.0 if params.use_ndo else 0.0
+    c[kernels.C_B_M] = model.damping_nspm / model.mass_kg
+    c[kernels.C_G2_NOMINAL] = g2_nominal
+
+
 class ExtendedStateObserver:
     """ESO (+ NDO) stepped once per sample with the measured position.
 
     ``update(y, u1, ps)`` advances the estimate from the previous sample to this one, with the
-    u1 and ps that were applied in between.
+    u1 and ps that were applied in between. A typed view of the compiled observer: its settings,
+    matrices and state are arrays the controllers share (``arrays``).
     """
 
-    def __init__(self, model: PlantParams, params: ObserverParams, period_s: float) -> None:
+    def __init__(
+        self,
+        model: PlantParams,
+        params: ObserverParams,
+        period_s: float,
+        arrays: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None,
+    ) -> None:
         if not (math.isfinite(period_s) and period_s > 0.0):
             raise ParameterError(f"observer period must be finite and > 0, got {period_s!r}")
         self.model = model
         self.params = params
         self.period_s = period_s
         self.n = 5 if params.use_ndo else 4
-        self._gains = params.gains
-        self._lambda = params.ndo_lambda_s
-        self._b_m = model.damping_nspm / model.mass_kg
-        self._g2_nominal = g2_g3(model, 0.0)[0] if params.discretisation == "exact" else 0.0
-        f, ly = linear_part(model, params, self._g2_nominal)
-        if params.discretisation == "exact":
-            phi, gy, gs, gf = discrete_matrices(f, ly, period_s)
-        else:  # forward Euler, for comparison with the paper's continuous design
-            phi = np.eye(self.n) + period_s * f
-            gy, gs, gf = period_s * ly, np.zeros(self.n), np.zeros(self.n)
-            gf[2] = period_s
-        self._phi = tuple(tuple(float(v) for v in row) for row in phi)
-        self._gy = tuple(float(v) for v in gy)
-        self._gs = tuple(float(v) for v in gs)
-        self._gf = tuple(float(v) for v in gf)
-        self._rows = tuple(zip(self._phi, self._gy, self._gs, self._gf, strict=True))
-        self.z: list[float] = [0.0] * self.n
-        self._y_prev = 0.0
+        self._o, self._g2_nominal = observer_matrices(model, params, period_s)
+        if arrays is None:
+            c = np.zeros(kernels.N_C)
+            s = kernels.new_state()
+        else:
+            c, o, s = arrays
+            o[:, :] = self._o
+            self._o = o
+        fill_observer_settings(c, model, params, self._g2_nominal)
+        c[kernels.C_PERIOD] = period_s
+        self._c = c
+        self._s = s
+        self._p = params_array(model)
+
+    @property
+    def z(self) -> NDArray[np.float64]:
+        """The estimate (x1, x2, x3, x4[, d1]): a view of the state."""
+        return self._s[kernels.S_Z : kernels.S_Z + self.n]
+
+    @z.setter
+    def z(self, values: Sequence[float]) -> None:
+        self._s[kernels.S_Z : kernels.S_Z + self.n] = values
+
+    @property
+    def y_prev(self) -> float:
+        return float(self._s[kernels.S_Y_PREV])
 
     def reset(self, y0_m: float) -> None:
         """Start at rest at the measured position."""
-        self.z = [0.0] * self.n
-        self.z[0] = y0_m
-        self._y_prev = y0_m
+        kernels.observer_reset(self._s, float(y0_m))
 
     @property
     def d1(self) -> float:
-        return self.z[4] if self.n == 5 else 0.0
+        return float(self._s[kernels.S_Z + 4])
 
     def held_input(self, u1_v: float, ps_pa: float) -> float:
         """The nonlinear x3-row terms held over a sample: g1 u1 + phi2 + g2_nominal x2."""
-        z = self.z
-        g1_pos, g1_neg = g1_gains(self.model, z[0], z[2], ps_pa)
-        g1u = (g1_pos if u1_v >= 0.0 else g1_neg) * u1_v
-        return g1u + phi2(self.model, z[0], z[1], z[2], ps_pa) + self._g2_nominal * z[1]
+        return float(kernels.held_input(self._p, self._c, self._s, float(u1_v), float(ps_pa)))
 
     def update(self, y_m: float, u1_v: float, ps_pa: float) -> None:
         """Advance one sample: from the previous measurement to ``y_m``."""
-        f_held = self.held_input(u1_v, ps_pa)
-        y0 = self._y_prev
-        dy = y_m - y0
-        z = self.z
-        # unrolled z' = Phi z + G_y y0 + G_s dy + G_f f: this runs once per sample in real time
-        if self.n == 5:
-            z0, z1, z2, z3, z4 = z
-            self.z = [
-                r[0] * z0
-                + r[1] * z1
-                + r[2] * z2
-                + r[3] * z3
-                + r[4] * z4
-                + a * y0
-                + b * dy
-                + c * f_held
-                for r, a, b, c in self._rows
-            ]
-        else:
-            z0, z1, z2, z3 = z
-            self.z = [
-                r[0] * z0 + r[1] * z1 + r[2] * z2 + r[3] * z3 + a * y0 + b * dy + c * f_held
-                for r, a, b, c in self._rows
-            ]
-        self._y_prev = y_m
+        kernels.observer_update(
+            self._p, self._c, self._o, self._s, float(y_m), float(u1_v), float(ps_pa)
+        )
 
     def x2_rate(self, y_m: float) -> float:
         """Continuous-time x2_hat' (ESO RHS, innovation included), for beta2c'."""
-        z = self.z
-        return z[2] - self._b_m * z[1] + self.d1 + self._gains[1] * (y_m - z[0])
+        return float(kernels.x2_rate(self._c, self._s, float(y_m)))
 
     def d1_rate(self, y_m: float) -> float:
         """Continuous-time d1_hat' = zeta' + x2_hat'/lambda = (a2/eps^2)/lambda * (y - x1)."""
-        if self.n == 4:
-            return 0.0
-        return self._gains[1] / self._lambda * (y_m - self.z[0])
+        return float(kernels.d1_rate(self._c, self._s, float(y_m)))
 
 
 def spectral_radii(

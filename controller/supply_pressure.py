@@ -3,7 +3,7 @@
 The PDV is assumed to run at a nominal opening u1n (5 V, half of u1max): the desired chamber
 pressures follow from the orifice equations at that opening and the force balance along the
 trajectory, with the NDO's d1 estimate as the load (a force m*d1), plus a margin pm for what the
-model does not know.
+model does not know. The law itself is compiled in :mod:`controller.kernels`; this is its API.
 """
 
 from __future__ import annotations
@@ -11,7 +11,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from controller import kernels
 from plant_emulator.errors import ParameterError
+from plant_emulator.hydraulics import params_array
 from plant_emulator.params import BAR, PlantParams
 
 
@@ -43,15 +45,14 @@ def variable_supply_pressure(
     p: PlantParams, s: SupplyPressureParams, yd1_mps: float, yd2_mps2: float, d1_mps2: float
 ) -> float:
     """Desired supply pressure psd (Pa), eqs 16 (forward, yd' >= 0) and 17 (backward)."""
-    a1, a2, m, b = p.area_piston_m2, p.area_rod_side_m2, p.mass_kg, p.damping_nspm
-    pr = p.tank_pressure_pa
-    if not s.use_load_estimate:
-        d1_mps2 = 0.0
-    q = yd1_mps * yd1_mps / (p.valve_gain**2 * s.nominal_u1_v**2)
-    if yd1_mps >= 0.0:
-        p2d = a2 * a2 * q + pr
-        p1d = (p2d * a2 + m * yd2_mps2 + b * yd1_mps - m * d1_mps2) / a1
-        return p1d + a1 * a1 * q + s.margin_pa
-    p1d = a1 * a1 * q + pr
-    p2d = (p1d * a1 - m * yd2_mps2 - b * yd1_mps + m * d1_mps2) / a2
-    return p2d + a2 * a2 * q + s.margin_pa
+    return float(
+        kernels.variable_supply_pressure(
+            params_array(p),
+            s.nominal_u1_v,
+            s.margin_pa,
+            s.use_load_estimate,
+            float(yd1_mps),
+            float(yd2_mps2),
+            float(d1_mps2),
+        )
+    )

@@ -8,6 +8,11 @@ controller may sample it. Spec strings (CLI ``--trajectory``):
   polynomial: zero velocity, acceleration and jerk at both ends)
 * ``cycle:amplitude_m=0.08,duration_s=1.5,dwell_s=0.5`` repeated smooth moves between
   -amplitude and +amplitude with dwells
+
+Each built-in trajectory compiles to an array (kind, a, b, c, d) evaluated by
+:func:`reference_kernel` (numba) inside the control step; the dataclasses' ``reference()`` call
+the same kernel, so every trajectory has one implementation. Any other object with a
+``reference(t_s)`` method and ``max_abs_position_m`` works too (evaluated in Python).
 """
 
 from __future__ import annotations
@@ -16,9 +21,17 @@ import math
 from dataclasses import dataclass, fields
 from typing import Protocol
 
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
 from plant_emulator.errors import ParameterError
 
 Reference = tuple[float, float, float, float]  # (yd, yd', yd'', yd''')
+
+SINE = 0.0  # (amplitude_m, omega_radps, offset_m, -)
+P2P = 1.0  # (start_m, end_m, t_start_s, duration_s)
+CYCLE = 2.0  # (amplitude_m, duration_s, dwell_s, -)
 
 
 class Trajectory(Protocol):
@@ -30,34 +43,7 @@ class Trajectory(Protocol):
     def max_abs_position_m(self) -> float: ...
 
 
-def _check_finite(obj: object) -> None:
-    for f in fields(obj):  # type: ignore[arg-type]
-        v = getattr(obj, f.name)
-        if not math.isfinite(v):
-            raise ParameterError(f"{type(obj).__name__}.{f.name} must be finite, got {v!r}")
-
-
-@dataclass(frozen=True)
-class Sine:
-    """yd = offset + amplitude sin(omega t)."""
-
-    amplitude_m: float = 0.1
-    omega_radps: float = 2.0
-    offset_m: float = 0.0
-
-    def __post_init__(self) -> None:
-        _check_finite(self)
-
-    def reference(self, t_s: float) -> Reference:
-        a, w = self.amplitude_m, self.omega_radps
-        s, c = math.sin(w * t_s), math.cos(w * t_s)
-        return (self.offset_m + a * s, a * w * c, -a * w * w * s, -a * w**3 * c)
-
-    @property
-    def max_abs_position_m(self) -> float:
-        return abs(self.offset_m) + abs(self.amplitude_m)
-
-
+@njit(cache=True, error_model="numpy")
 def _septic(tau: float) -> tuple[float, float, float, float]:
     """s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1] and its derivatives."""
     if tau <= 0.0:
@@ -74,8 +60,84 @@ def _septic(tau: float) -> tuple[float, float, float, float]:
     return (s, s1, s2, s3)
 
 
+@njit(cache=True, error_model="numpy")
+def _p2p(start: float, end: float, t_start: float, duration: float, t_s: float) -> Reference:
+    d = end - start
+    tt = duration
+    s, s1, s2, s3 = _septic((t_s - t_start) / tt)
+    return (start + d * s, d * s1 / tt, d * s2 / (tt * tt), d * s3 / (tt * tt * tt))
+
+
+@njit(cache=True, error_model="numpy")
+def reference_kernel(tr: NDArray[np.float64], t_s: float) -> Reference:
+    """(yd, yd', yd'', yd''') of the compiled trajectory ``tr`` at t_s."""
+    kind = tr[0]
+    if kind == SINE:
+        a = tr[1]
+        w = tr[2]
+        s = math.sin(w * t_s)
+        c = math.cos(w * t_s)
+        return (tr[3] + a * s, a * w * c, -a * w * w * s, -a * (w * w * w) * c)
+    if kind == P2P:
+        return _p2p(tr[1], tr[2], tr[3], tr[4], t_s)
+    a = tr[1]
+    tt = tr[2]
+    dw = tr[3]
+    half = 0.5 * tt
+    if t_s < half + dw:  # first half move 0 -> +a
+        return _p2p(0.0, a, 0.0, half, t_s)
+    period = 2.0 * (tt + dw)
+    phase = (t_s - half - dw) % period
+    if phase < tt + dw:
+        return _p2p(a, -a, 0.0, tt, phase)
+    return _p2p(-a, a, 0.0, tt, phase - tt - dw)
+
+
+def trajectory_array(traj: object) -> NDArray[np.float64] | None:
+    """The compiled form of a built-in trajectory, or None for any other object."""
+    make = getattr(traj, "kernel_array", None)
+    return make() if callable(make) else None
+
+
+def _check_finite(obj: object) -> None:
+    for f in fields(obj):  # type: ignore[arg-type]
+        v = getattr(obj, f.name)
+        if not math.isfinite(v):
+            raise ParameterError(f"{type(obj).__name__}.{f.name} must be finite, got {v!r}")
+
+
+class _Compiled:
+    """Shared by the built-in trajectories: reference() through the compiled kernel."""
+
+    def kernel_array(self) -> NDArray[np.float64]:
+        raise NotImplementedError
+
+    def reference(self, t_s: float) -> Reference:
+        r = reference_kernel(self.kernel_array(), float(t_s))
+        return (float(r[0]), float(r[1]), float(r[2]), float(r[3]))
+
+
 @dataclass(frozen=True)
-class PointToPoint:
+class Sine(_Compiled):
+    """yd = offset + amplitude sin(omega t)."""
+
+    amplitude_m: float = 0.1
+    omega_radps: float = 2.0
+    offset_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+
+    def kernel_array(self) -> NDArray[np.float64]:
+        return np.array([SINE, self.amplitude_m, self.omega_radps, self.offset_m, 0.0])
+
+    @property
+    def max_abs_position_m(self) -> float:
+        return abs(self.offset_m) + abs(self.amplitude_m)
+
+
+@dataclass(frozen=True)
+class PointToPoint(_Compiled):
     """Smooth move from start to end in duration_s, starting at t_start_s."""
 
     start_m: float = 0.0
@@ -88,11 +150,8 @@ class PointToPoint:
         if self.duration_s <= 0.0:
             raise ParameterError(f"PointToPoint.duration_s must be > 0, got {self.duration_s}")
 
-    def reference(self, t_s: float) -> Reference:
-        d = self.end_m - self.start_m
-        tt = self.duration_s
-        s, s1, s2, s3 = _septic((t_s - self.t_start_s) / tt)
-        return (self.start_m + d * s, d * s1 / tt, d * s2 / tt**2, d * s3 / tt**3)
+    def kernel_array(self) -> NDArray[np.float64]:
+        return np.array([P2P, self.start_m, self.end_m, self.t_start_s, self.duration_s])
 
     @property
     def max_abs_position_m(self) -> float:
@@ -100,7 +159,7 @@ class PointToPoint:
 
 
 @dataclass(frozen=True)
-class Cycle:
+class Cycle(_Compiled):
     """Back-and-forth smooth moves between -amplitude and +amplitude, dwelling at each end.
 
     Starts at 0 with a half move to +amplitude, then full moves of ``duration_s``.
@@ -115,16 +174,8 @@ class Cycle:
         if self.duration_s <= 0.0 or self.dwell_s < 0.0:
             raise ParameterError("Cycle needs duration_s > 0 and dwell_s >= 0")
 
-    def reference(self, t_s: float) -> Reference:
-        a, tt, dw = self.amplitude_m, self.duration_s, self.dwell_s
-        half = 0.5 * tt
-        if t_s < half + dw:  # first half move 0 -> +a
-            return PointToPoint(0.0, a, 0.0, half).reference(t_s)
-        period = 2.0 * (tt + dw)
-        phase = (t_s - half - dw) % period
-        if phase < tt + dw:
-            return PointToPoint(a, -a, 0.0, tt).reference(phase)
-        return PointToPoint(-a, a, 0.0, tt).reference(phase - tt - dw)
+    def kernel_array(self) -> NDArray[np.float64]:
+        return np.array([CYCLE, self.amplitude_m, self.duration_s, self.dwell_s, 0.0])
 
     @property
     def max_abs_position_m(self) -> float:

@@ -64,7 +64,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
         wire = WireModel(args.wire_quantisation)
         wire.codec  # noqa: B018 - load the profile now: a bad profile fails before any run
-        kwargs = {"measure": wire.measure, "actuate": wire.actuate}
+        kwargs = {"quantisation": wire.quantisation()}
     jobs: list[Job] = [(n, scenario, config, kwargs) for n in names]
     results = run_many(jobs, _workers(args), label=lambda j: j[0].upper())
     summary = build_summary(

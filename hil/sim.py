@@ -4,21 +4,29 @@ One sample k at t_k = k T: the sensor reads the plant position (optionally throu
 quantisation of the DBC), the controller steps and returns (u1, u2), the plant integrates
 [t_k, t_{k+1}) with that command held (zero-order hold, no transport delay). This is also exactly
 what lockstep ``hil run`` does over a bus.
+
+The loop is compiled whole (:func:`run_samples`: the same plant and controller kernels the nodes
+call once per sample), so a 10 s scenario takes tens of milliseconds once compiled.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from controller.controllers import ControllerConfig, make_controller
-from controller.trajectory import Sine, Trajectory
-from plant_emulator.errors import ParameterError
-from plant_emulator.integrator import IntegratorSettings, advance
+from controller import kernels as ctrl_kernels
+from controller.controllers import Controller, ControllerConfig, make_controller
+from controller.trajectory import Sine, Trajectory, reference_kernel, trajectory_array
+from plant_emulator import kernels as plant_kernels
+from plant_emulator.errors import InvalidInput, ParameterError
+from plant_emulator.hydraulics import params_array
+from plant_emulator.integrator import IntegratorSettings
 from plant_emulator.model import MODELS, N_POWER, POWER_INDEX, PlantModel
 from plant_emulator.params import BAR, PlantParams
 
@@ -119,39 +127,87 @@ ESTIMATE_KEYS = {
 
 
 class PlantRecorder:
-    """Per-sample record of the plant's true state, shared by ``hil sim`` and the emulator."""
+    """Per-sample record of the plant's true state, shared by ``hil sim`` and the emulator.
+
+    The loop stores only what it has (time, state at the sample's start, command applied) into
+    preallocated arrays; every derived column (pressures, x3, its rate, the lumped disturbance
+    the ESO estimates, d1, d2, supply flow) is computed afterwards, vectorised and compiled, by
+    :meth:`columns`. Recording therefore costs the loop no more than three array writes.
+    """
 
     def __init__(self, n: int, model: PlantModel, params: PlantParams, config: ControllerConfig):
-        self.cols = {name: np.full(n, np.nan) for name in PLANT_SERIES}
         self.model = model
         self.params = params
         self.config = config
-        self.qs_index = POWER_INDEX["supply_flow"]
+        self.t = np.full(n, np.nan)
+        self.states = np.full((n, model.n_state), np.nan)
+        self.u = np.full((n, 2), np.nan)
 
-    def record(self, k: int, t: float, x: tuple[float, ...], u: tuple[float, float]) -> None:
-        model, params = self.model, self.params
-        a1, a2, m = params.area_piston_m2, params.area_rod_side_m2, params.mass_kg
-        dx, powers = model.rhs(t, x, u, params)
-        p1, p2, ps = model.pressures(x, u, params)
-        x3_true = (p1 * a1 - p2 * a2) / m
-        x3_rate = dx[2] if model.name == "reduced" else (a1 * dx[2] - a2 * dx[3]) / m
-        c = self.cols
-        c["t_s"][k] = t
-        c["y_m"][k] = x[0]
-        c["u1_v"][k] = u[0]
-        c["u2_v"][k] = u[1]
-        c["v_mps"][k] = x[1]
-        c["p1_pa"][k] = p1
-        c["p2_pa"][k] = p2
-        c["ps_pa"][k] = ps
-        c["x3_mps2"][k] = x3_true
-        c["x3_rate_mps3"][k] = x3_rate
-        c["lumped_x4_mps3"][k] = _lumped_disturbance(
-            self.config, x[0], x[1], x3_true, x3_rate, u[0], ps
+    def record(self, k: int, t: float, x: Sequence[float], u: tuple[float, float]) -> None:
+        self.t[k] = t
+        self.states[k] = x
+        self.u[k, 0] = u[0]
+        self.u[k, 1] = u[1]
+
+    def columns(self, n: int | None = None) -> dict[str, NDArray[np.float64]]:
+        """The PLANT_SERIES columns of the first ``n`` samples (default all)."""
+        n = self.t.shape[0] if n is None else n
+        return plant_columns(
+            self.model, self.params, self.config, self.t[:n], self.states[:n], self.u[:n]
         )
-        c["d1_mps2"][k] = params.disturbance.d1(t)
-        c["d2_mps3"][k] = params.disturbance.d2(t)
-        c["supply_flow_m3ps"][k] = powers[self.qs_index]
+
+    @property
+    def cols(self) -> dict[str, NDArray[np.float64]]:
+        return self.columns()
+
+
+def plant_columns(
+    model: PlantModel,
+    params: PlantParams,
+    config: ControllerConfig,
+    t: NDArray[np.float64],
+    states: NDArray[np.float64],
+    u: NDArray[np.float64],
+) -> dict[str, NDArray[np.float64]]:
+    """PLANT_SERIES from recorded (t, state, command), computed after the run."""
+    t = np.ascontiguousarray(t, dtype=np.float64)
+    states = np.ascontiguousarray(states, dtype=np.float64)
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    out = np.full((t.shape[0], 8), np.nan)
+    plant_kernels.record_outputs(model.model_id, t, states, u, params_array(params), out)
+    lumped = np.full(t.shape[0], np.nan)
+    _lumped_series(params_array(config.model), states, u, out, lumped)
+    return {
+        "t_s": t.copy(),
+        "y_m": states[:, 0].copy(),
+        "u1_v": u[:, 0].copy(),
+        "u2_v": u[:, 1].copy(),
+        "v_mps": states[:, 1].copy(),
+        "p1_pa": out[:, 0],
+        "p2_pa": out[:, 1],
+        "ps_pa": out[:, 2],
+        "x3_mps2": out[:, 3],
+        "x3_rate_mps3": out[:, 4],
+        "lumped_x4_mps3": lumped,
+        "d1_mps2": out[:, 5],
+        "d2_mps3": out[:, 6],
+        "supply_flow_m3ps": out[:, 7],
+    }
+
+
+@njit(cache=True, error_model="numpy")
+def _lumped_series(
+    p_ctrl: NDArray[np.float64],
+    states: NDArray[np.float64],
+    u: NDArray[np.float64],
+    out: NDArray[np.float64],
+    lumped: NDArray[np.float64],
+) -> None:
+    """x3' minus the controller model's g1 u1 + phi2 at the true state: the ESO's x4 target."""
+    for k in range(states.shape[0]):
+        lumped[k] = ctrl_kernels.lumped_disturbance(
+            p_ctrl, states[k, 0], states[k, 1], out[k, 3], out[k, 4], u[k, 0], out[k, 2]
+        )
 
 
 def merge_series(
@@ -181,14 +237,90 @@ class SimResult:
         return (t >= lo - 1e-12) & (t <= hi + 1e-12)
 
 
-def _lumped_disturbance(
-    config: ControllerConfig, y: float, v: float, x3: float, x3_rate: float, u1: float, ps: float
-) -> float:
-    """x3' minus the controller model's g1 u1 + phi2 at the true state: the ESO's x4 target."""
-    from controller.model_terms import g1_gains, phi2
+@dataclass(frozen=True)
+class Quantisation:
+    """The wire's resolution of position and commands, as the compiled loop applies it.
 
-    g1p, g1n = g1_gains(config.model, y, x3, ps)
-    return x3_rate - (g1p if u1 >= 0.0 else g1n) * u1 - phi2(config.model, y, v, x3, ps)
+    Each row is (enabled, scale, offset, min, max, si_per_unit) of one DBC signal: position_m,
+    u1_v, u2_v. A value is quantised as the codec encodes then decodes it,
+    ``(round((v/si - offset)/scale) * scale + offset) * si``; a value outside [min, max] is
+    passed unchanged (the sensor would report a fault, the codec would refuse the command).
+    Built from a device profile by :meth:`hil.wire.WireModel.quantisation`.
+    """
+
+    table: NDArray[np.float64]
+
+    @staticmethod
+    def none() -> Quantisation:
+        return Quantisation(np.zeros((3, 6)))
+
+
+@njit(cache=True, error_model="numpy")
+def quantise(value: float, q: NDArray[np.float64]) -> float:
+    """``value`` through one signal's resolution (see :class:`Quantisation`)."""
+    if q[0] == 0.0:
+        return value
+    scale = q[1]
+    phys = value / q[5]
+    tol = 1e-9 * abs(scale)
+    if phys < q[3] - tol or phys > q[4] + tol:
+        return value
+    raw = np.rint((phys - q[2]) / scale)
+    return (raw * scale + q[2]) * q[5]
+
+
+#: Columns of the compiled loop's record, in order.
+_REC = ("t_s", "yd_m", "y_meas_m", "u1_v", "u2_v")
+_REC_STATE = len(_REC)  # then the plant state (up to 5), then the estimate z (5)
+_REC_COLS = _REC_STATE + 10
+
+
+@njit(cache=True, error_model="numpy")
+def run_samples(
+    k0: int,
+    k1: int,
+    model: int,
+    pp: NDArray[np.float64],
+    cp: NDArray[np.float64],
+    cc: NDArray[np.float64],
+    co: NDArray[np.float64],
+    cs: NDArray[np.float64],
+    tr: NDArray[np.float64],
+    x: NDArray[np.float64],
+    energy: NDArray[np.float64],
+    period: float,
+    n_sub: int,
+    quant: NDArray[np.float64],
+    observer: bool,
+    rec: NDArray[np.float64],
+) -> int:
+    """Samples k0..k1-1 of the offline closed loop, compiled whole: measure (through the wire's
+    resolution), control step, record, integrate the period with the command held.
+
+    Returns -1, or the first sample whose measurement was not finite (the loop stops there)."""
+    h = period / n_sub
+    n_state = x.shape[0]
+    for k in range(k0, k1):
+        t = k * period
+        y_meas = quantise(x[0], quant[0])
+        if not math.isfinite(y_meas):
+            return k
+        yd, yd1, yd2, yd3 = reference_kernel(tr, t)
+        u1, u2 = ctrl_kernels.step(cp, cc, co, cs, y_meas, yd, yd1, yd2, yd3)
+        u1 = quantise(u1, quant[1])
+        u2 = quantise(u2, quant[2])
+        rec[k, 0] = t
+        rec[k, 1] = yd
+        rec[k, 2] = y_meas
+        rec[k, 3] = u1
+        rec[k, 4] = u2
+        for i in range(n_state):
+            rec[k, 5 + i] = x[i]
+        if observer:
+            for i in range(5):
+                rec[k, 10 + i] = cs[ctrl_kernels.S_Z + i]
+        plant_kernels.advance_substeps(model, t, 0, n_sub, x, u1, u2, pp, h, energy)
+    return -1
 
 
 def simulate(
@@ -198,50 +330,138 @@ def simulate(
     measure: Quantiser | None = None,
     actuate: Actuator | None = None,
     progress: Callable[[float], None] | None = None,
+    quantisation: Quantisation | None = None,
 ) -> SimResult:
-    """Run one controller on the scenario. ``measure``/``actuate`` model the wire format."""
+    """Run one controller on the scenario.
+
+    ``quantisation`` models the wire's resolution inside the compiled loop. ``measure`` and
+    ``actuate`` are arbitrary Python hooks on the measurement and the command (a custom wire
+    model, a delay study); with them, or with a trajectory that is not built in, the loop runs in
+    Python around the same compiled steps (same results, slower)."""
     config = config or ControllerConfig()
     model = scenario.model
     params = scenario.plant
     period = scenario.period_s
     n = scenario.samples
     ctrl = make_controller(controller_name, config, scenario.trajectory, period)
-    x = model.initial_state(
-        params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+    x = np.array(
+        model.initial_state(
+            params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+        ),
+        dtype=np.float64,
     )
-    energy = [0.0] * N_POWER
-    recorder = PlantRecorder(n, model, params, config)
-    ccols = {name: np.full(n, np.nan) for name in CONTROLLER_SERIES}
-    traj = scenario.trajectory
-    settings = scenario.integrator
-    progress_every = max(1, n // 20)
     kinetic0 = 0.5 * params.mass_kg * x[1] * x[1]
+    energy = np.zeros(N_POWER)
+    n_sub = scenario.integrator.substeps(period)
+    rec = np.full((n, _REC_COLS), np.nan)
+    pp = params_array(params)
+    cp, cc, co, cs = ctrl.arrays
+    tr = trajectory_array(scenario.trajectory)
+    quant = (quantisation or Quantisation.none()).table
+    observer = ctrl.observer is not None
+    chunks = 20 if progress is not None else 1
+    bounds = np.linspace(0, n, chunks + 1).round().astype(int)
+    if tr is not None and measure is None and actuate is None:
+        for a, b in itertools.pairwise(bounds):
+            bad = run_samples(
+                int(a),
+                int(b),
+                model.model_id,
+                pp,
+                cp,
+                cc,
+                co,
+                cs,
+                tr,
+                x,
+                energy,
+                period,
+                n_sub,
+                quant,
+                observer,
+                rec,
+            )
+            if bad >= 0:
+                raise InvalidInput(
+                    f"non-finite measurement: t_s={bad * period!r}, position_m={x[0]!r}"
+                )
+            if progress is not None:
+                progress(b / n)
+    else:
+        _python_loop(
+            ctrl,
+            model,
+            pp,
+            x,
+            energy,
+            period,
+            n_sub,
+            quant,
+            measure,
+            actuate,
+            rec,
+            progress,
+            observer,
+        )
+    recorder = PlantRecorder(n, model, params, config)
+    recorder.t[:] = rec[:, 0]
+    recorder.states[:] = rec[:, _REC_STATE : _REC_STATE + model.n_state]
+    recorder.u[:] = rec[:, 3:5]
+    ccols = {
+        "yd_m": rec[:, 1].copy(),
+        "y_meas_m": rec[:, 2].copy(),
+        **{name: rec[:, 10 + i].copy() for i, name in enumerate(CONTROLLER_SERIES[2:])},
+    }
     diverged_at: float | None = None
-    for k in range(n):
-        t = k * period
-        y_meas = measure(x[0]) if measure is not None else x[0]
-        u1, u2 = ctrl.step(t, y_meas)
-        if actuate is not None:
-            u1, u2 = actuate(u1, u2)
-        u = (u1, u2)
-        recorder.record(k, t, x, u)
-        ccols["yd_m"][k] = traj.reference(t)[0]
-        ccols["y_meas_m"][k] = y_meas
-        est = ctrl.estimates()
-        for col, key in ESTIMATE_KEYS.items():
-            ccols[col][k] = est.get(key, math.nan)
-        if diverged_at is None and est and not all(math.isfinite(v) for v in est.values()):
-            diverged_at = t
-        x = advance(model, t, x, u, params, period, settings, energy)
-        if progress is not None and (k + 1) % progress_every == 0:
-            progress((k + 1) / n)
+    if observer:
+        bad_rows = np.flatnonzero(~np.all(np.isfinite(rec[:, 10:15]), axis=1))
+        if bad_rows.size:
+            diverged_at = float(rec[bad_rows[0], 0])
     names = list(POWER_INDEX)
     return SimResult(
         controller=controller_name.upper(),
         scenario=scenario,
         series=merge_series(recorder.cols, ccols),
-        energy_j={name: energy[i] for i, name in enumerate(names)},
+        energy_j={name: float(energy[i]) for i, name in enumerate(names)},
         kinetic_change_j=0.5 * params.mass_kg * x[1] * x[1] - kinetic0,
-        steps_total=n * settings.substeps(period),
+        steps_total=n * n_sub,
         diverged_at_s=diverged_at,
     )
+
+
+def _python_loop(
+    ctrl: Controller,
+    model: PlantModel,
+    pp: NDArray[np.float64],
+    x: NDArray[np.float64],
+    energy: NDArray[np.float64],
+    period: float,
+    n_sub: int,
+    quant: NDArray[np.float64],
+    measure: Quantiser | None,
+    actuate: Actuator | None,
+    rec: NDArray[np.float64],
+    progress: Callable[[float], None] | None,
+    observer: bool,
+) -> None:
+    """The loop of :func:`run_samples` in Python, for Python hooks and custom trajectories."""
+    n = rec.shape[0]
+    h = period / n_sub
+    every = max(1, n // 20)
+    n_state = x.shape[0]
+    s = ctrl.arrays[3]
+    for k in range(n):
+        t = k * period
+        y_meas = measure(float(x[0])) if measure is not None else float(quantise(x[0], quant[0]))
+        u1, u2 = ctrl.step(t, y_meas)
+        if actuate is not None:
+            u1, u2 = actuate(u1, u2)
+        else:
+            u1, u2 = float(quantise(u1, quant[1])), float(quantise(u2, quant[2]))
+        rec[k, 0:5] = (t, ctrl.trajectory.reference(t)[0], y_meas, u1, u2)
+        rec[k, 5 : 5 + n_state] = x
+        if observer:
+            rec[k, 10:15] = s[ctrl_kernels.S_Z : ctrl_kernels.S_Z + 5]
+        plant_kernels.advance_substeps(model.model_id, t, 0, n_sub, x, u1, u2, pp, h, energy)
+        if progress is not None and (k + 1) % every == 0:
+            progress((k + 1) / n)

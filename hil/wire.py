@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from hil.codec import Codec, load_profile
 from hil.errors import EncodeError
 from hil.frames import (
@@ -20,6 +22,7 @@ from hil.frames import (
     encode_position,
     position_from_fields,
 )
+from hil.sim import Quantisation
 
 
 class WireModel:
@@ -37,6 +40,19 @@ class WireModel:
         if self._codec is None:
             self._codec = Codec(load_profile(self.profile))
         return self._codec
+
+    def quantisation(self) -> Quantisation:
+        """The same resolution as a table for the compiled loop (position_m, u1_v, u2_v); tests
+        check it against :meth:`measure` and :meth:`actuate`, which go through the codec."""
+        table = np.zeros((3, 6))
+        for row, (group, name) in enumerate(
+            (("position", "position_m"), ("command", "u1_v"), ("command", "u2_v"))
+        ):
+            sig = next(m.fields[name] for m in self.codec.messages(group) if name in m.fields)
+            lo = -np.inf if sig.minimum is None else sig.minimum
+            hi = np.inf if sig.maximum is None else sig.maximum
+            table[row] = (1.0, sig.scale, sig.offset, lo, hi, sig.si_per_unit)
+        return Quantisation(table)
 
     def measure(self, position_m: float) -> float:
         c = self.codec

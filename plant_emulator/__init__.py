@@ -1,5 +1,6 @@
 """Physics of the single-rod electrohydraulic cylinder: pure models and an integrator (no I/O)."""
 
+from plant_emulator import jit as _jit  # noqa: F401  (numba's cache directory, before any @njit)
 from plant_emulator.errors import HilError, InvalidInput, ParameterError
 from plant_emulator.integrator import DEFAULT_MAX_STEP_S, IntegratorSettings, advance, rk4_step
 from plant_emulator.model import MODELS, PHYSICAL, POWER_TERMS, REDUCED, PlantModel, derivatives

@@ -1,4 +1,5 @@
-"""Fixed-step RK4 with sub-steps and zero-order-hold input. No I/O, no clock.
+"""Fixed-step RK4 with sub-steps and zero-order-hold input: the typed API over the compiled
+integrator (:func:`plant_emulator.kernels.advance_substeps`). No I/O, no clock.
 
 The plant is advanced over one controller sample (or any interval) in ``n`` equal sub-steps no
 longer than ``max_step_s``. The power terms returned by the right-hand side are integrated with
@@ -9,10 +10,14 @@ accurate as the state itself.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import MutableSequence, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
+from plant_emulator import kernels
 from plant_emulator.errors import ParameterError
+from plant_emulator.hydraulics import params_array
 from plant_emulator.model import Input, PlantModel, State
 from plant_emulator.params import PlantParams
 
@@ -44,18 +49,21 @@ def rk4_step(
     model: PlantModel, t: float, x: Sequence[float], u: Input, params: PlantParams, h: float
 ) -> tuple[State, list[float]]:
     """One classical RK4 step; returns (x_next, energy increments over the step)."""
-    rhs = model.rhs
-    half = 0.5 * h
-    k1, w1 = rhs(t, x, u, params)
-    k2, w2 = rhs(t + half, [a + half * b for a, b in zip(x, k1, strict=True)], u, params)
-    k3, w3 = rhs(t + half, [a + half * b for a, b in zip(x, k2, strict=True)], u, params)
-    k4, w4 = rhs(t + h, [a + h * b for a, b in zip(x, k3, strict=True)], u, params)
-    s = h / 6.0
-    x_next = [
-        a + s * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)
-    ]
-    dw = [s * (b + 2.0 * (c + d) + e) for b, c, d, e in zip(w1, w2, w3, w4, strict=True)]
-    return model.project(x_next, u, params), dw
+    state = np.array(x, dtype=np.float64)
+    energy = np.zeros(kernels.N_POWER)
+    kernels.advance_substeps(
+        model.model_id,
+        float(t),
+        0,
+        1,
+        state,
+        float(u[0]),
+        float(u[1]),
+        params_array(params),
+        float(h),
+        energy,
+    )
+    return tuple(float(v) for v in state), [float(v) for v in energy]
 
 
 def advance(
@@ -66,7 +74,7 @@ def advance(
     params: PlantParams,
     interval_s: float,
     settings: IntegratorSettings,
-    energy: list[float] | None = None,
+    energy: MutableSequence[float] | None = None,
 ) -> State:
     """Advance the plant by ``interval_s`` with the input held (ZOH).
 
@@ -77,9 +85,20 @@ def advance(
         return tuple(x)
     n = settings.substeps(interval_s)
     h = interval_s / n
-    state: State = tuple(x)
-    for i in range(n):
-        state, dw = rk4_step(model, t + i * h, state, u, params, h)
-        if energy is not None:
-            energy[:] = [a + b for a, b in zip(energy, dw, strict=True)]
-    return state
+    state = np.array(x, dtype=np.float64)
+    acc = np.zeros(kernels.N_POWER) if energy is None else np.array(energy, dtype=np.float64)
+    kernels.advance_substeps(
+        model.model_id,
+        float(t),
+        0,
+        n,
+        state,
+        float(u[0]),
+        float(u[1]),
+        params_array(params),
+        h,
+        acc,
+    )
+    if energy is not None:
+        energy[:] = [float(v) for v in acc]
+    return tuple(float(v) for v in state)
