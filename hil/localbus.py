@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import mmap
 import os
 import re
 import secrets
@@ -92,6 +93,7 @@ F_CONTROL = 0x80
 _KNOWN_FLAGS = F_EXTENDED | F_REMOTE | F_ERROR | F_FD | F_BRS | F_ESI | F_CONTROL
 
 CTRL_JOIN = 1
+JOINS_FILE = ".joins"
 
 
 def _flag_table() -> tuple[tuple[bool, bool, bool, bool, bool, bool, int] | None, ...]:
@@ -184,7 +186,8 @@ def _channel_name(channel: Any) -> str:
 def _ensure_private_dir(path: Path, what: str) -> None:
     """Create ``path`` with mode 0700 or check that the existing one is ours and private."""
     try:
-        path.mkdir(mode=0o700, parents=False, exist_ok=True)
+        with contextlib.suppress(FileExistsError):  # a file or symlink: refused below
+            path.mkdir(mode=0o700, parents=False)
         st = path.lstat()
     except FileNotFoundError as exc:
         raise can.CanInitializationError(
@@ -247,6 +250,50 @@ def max_dgram_qlen() -> int | None:
         return None
 
 
+def _is_stale(path: str) -> bool:
+    """True if nobody listens on the socket file ``path`` (its process died)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(path)
+        except ConnectionRefusedError:
+            return True
+        except OSError:
+            return False
+    return False
+
+
+def sweep_stale_channels(root: Path, keep: Path | None = None, min_age_s: float = 10.0) -> int:
+    """Remove channel directories whose every node died without shutting down; how many.
+
+    Killed runs leave their socket files behind. Directories changed in the last ``min_age_s``
+    are left alone (a node may be joining); at most 64 directories are looked at per call.
+    """
+    removed = 0
+    now = time.time()
+    try:
+        entries = list(os.scandir(root))[:64]
+    except OSError:
+        return 0
+    for entry in entries:
+        try:
+            if not entry.is_dir(follow_symlinks=False) or Path(entry.path) == keep:
+                continue
+            if now - entry.stat(follow_symlinks=False).st_mtime < min_age_s:
+                continue
+            names = os.listdir(entry.path)
+            sockets = [n for n in names if _SOCKET_NAME.fullmatch(n)]
+            if not all(_is_stale(os.path.join(entry.path, n)) for n in sockets):
+                continue
+            for n in names:
+                if n == JOINS_FILE or n in sockets:
+                    os.unlink(os.path.join(entry.path, n))
+            os.rmdir(entry.path)
+            removed += 1
+        except OSError:
+            continue  # someone else is using or removing it
+    return removed
+
+
 class LocalBus(BusABC):
     """A CAN channel shared by the processes of one host through AF_UNIX datagram sockets.
 
@@ -266,7 +313,7 @@ class LocalBus(BusABC):
         bitrate: int | None = None,
         fd: bool = False,
         socket_dir: str | os.PathLike[str] | None = None,
-        rescan_interval_s: float = 0.05,
+        rescan_interval_s: float = 0.1,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
@@ -298,6 +345,7 @@ class LocalBus(BusABC):
             )
         _ensure_private_dir(root, "socket directory")
         self._bind()
+        sweep_stale_channels(root, keep=self.directory)
         assert self._sock is not None
         sock = self._sock
         self.timestamp_source: str = "sender time.time()"
@@ -316,13 +364,19 @@ class LocalBus(BusABC):
         self._peers: list[str] = []
         self._peer_set: set[str] = set()
         self._waiters: dict[str, socket.socket] = {}  # connected sockets to wait for room
+        self._dir_str: str = str(self.directory)
         self._dir_mtime_ns: int = -1
         self._next_scan: float = 0.0
+        self._joins: mmap.mmap | None = None
+        self._joins_seen: bytes = b""
         self._closed: bool = False
         self.channel_info = f"hil_local channel {name!r} ({self.directory})" + (
             f", nominal {self.bitrate} bit/s" if self.bitrate else ""
         )
         try:
+            self._joins = self._open_joins()
+            if self._joins is not None:
+                self._joins[:8] = secrets.token_bytes(8)  # tell the others: list the directory
             self._rescan()
             join = HEADER.pack(VERSION, F_CONTROL, 0, CTRL_JOIN, time.time())
             self._deliver(join, None)
@@ -356,6 +410,28 @@ class LocalBus(BusABC):
             self.path = str(path)
             return
 
+    def _open_joins(self) -> mmap.mmap | None:
+        """The channel's join token, shared memory of 8 bytes (``.joins``); None if unusable.
+
+        A node writes a new random token once it is bound; ``send`` compares the token with the
+        one it saw at its last listing (~0.15 us) and lists the directory when it changed, so a
+        node that joins late hears every frame sent after it joined.
+        """
+        path = self.directory / JOINS_FILE
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(path, flags, 0o600)
+        except OSError:
+            return None
+        try:
+            if os.fstat(fd).st_size < 8:
+                os.ftruncate(fd, 8)
+            return mmap.mmap(fd, 8)
+        except (OSError, ValueError):
+            return None
+        finally:
+            os.close(fd)
+
     def _close_socket(self) -> None:
         if self._sock is not None:
             with contextlib.suppress(OSError):
@@ -366,8 +442,17 @@ class LocalBus(BusABC):
         for w in self._waiters.values():
             w.close()
         self._waiters.clear()
+        if self._joins is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._joins.close()
+            self._joins = None
+        # the last node of the channel removes it (best effort: a node joining meanwhile makes
+        # rmdir fail, or re-creates the directory and its join token)
         with contextlib.suppress(OSError):
-            os.rmdir(self.directory)  # only when empty: the last node of the channel
+            if not any(_SOCKET_NAME.fullmatch(n) for n in os.listdir(self.directory)):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.directory / JOINS_FILE)
+                os.rmdir(self.directory)
 
     def shutdown(self) -> None:
         """Close and unlink this node's socket; remove the channel directory if it is empty."""
@@ -384,12 +469,14 @@ class LocalBus(BusABC):
     # ------------------------------------------------------------------ peers
     def _rescan(self) -> None:
         """List the channel directory: add new peers, forget those whose file is gone."""
+        if self._joins is not None:
+            self._joins_seen = self._joins[:8]
         try:
             self._dir_mtime_ns = os.stat(self.directory).st_mtime_ns
-            names = [e.name for e in os.scandir(self.directory)]
+            names = os.listdir(self.directory)
         except OSError:
             return
-        base = str(self.directory)
+        base = self._dir_str
         found = {
             f"{base}/{n}" for n in names if _SOCKET_NAME.fullmatch(n) and f"{base}/{n}" != self.path
         }
@@ -410,7 +497,7 @@ class LocalBus(BusABC):
 
     def _add_peer(self, addr: str) -> None:
         head, _, tail = addr.rpartition("/")
-        if head != str(self.directory) or not _SOCKET_NAME.fullmatch(tail) or addr == self.path:
+        if head != self._dir_str or not _SOCKET_NAME.fullmatch(tail) or addr == self.path:
             return  # not a node of this channel (e.g. a test writing raw datagrams)
         self._peer_set.add(addr)
         self._peers = sorted(self._peer_set)
@@ -447,9 +534,11 @@ class LocalBus(BusABC):
         """
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
-        now = time.monotonic()
-        if now >= self._next_scan:
-            self._maybe_rescan(now)
+        joins = self._joins
+        if joins is not None and joins[:8] != self._joins_seen:
+            self._rescan()  # a node joined
+        elif (now := time.monotonic()) >= self._next_scan:
+            self._maybe_rescan(now)  # safety net: the directory's mtime
         arb = msg.arbitration_id
         ext = msg.is_extended_id
         remote = msg.is_remote_frame
@@ -541,36 +630,39 @@ class LocalBus(BusABC):
 
     # ------------------------------------------------------------------ receive
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        """One frame: wait in ``select`` (if ``timeout`` is not 0) then a non-blocking read.
+
+        Waiting first saves a failed read (and its exception, ~4 us) in the common case of a
+        loop that waits for a frame that has not come yet; ``timeout=0`` only reads.
+        """
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
         recvmsg = self._recvmsg
         anc_size = self._anc_size
-        deadline = None
+        rlist = self._rlist
+        wait = timeout
+        deadline = time.monotonic() + timeout if timeout is not None and timeout > 0 else None
         while True:
+            if wait is None:
+                select.select(rlist, [], [])
+            elif wait > 0 and not select.select(rlist, [], [], wait)[0]:
+                return None, False
             try:
                 raw, anc, flags, addr = recvmsg(MAX_DATAGRAM + 1, anc_size, MSG_DONTWAIT)
             except BlockingIOError:
-                if timeout is None:
-                    select.select(self._rlist, [], [])
-                    continue
-                if deadline is None:
-                    deadline = time.monotonic() + timeout
-                    remaining = timeout
-                else:
-                    remaining = deadline - time.monotonic()
-                if remaining <= 0:
+                if wait is not None and wait <= 0:
                     return None, False
-                if not select.select(self._rlist, [], [], remaining)[0]:
-                    return None, False
-                continue
             except OSError as exc:
                 raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
-            if addr and addr not in self._peer_set and isinstance(addr, str):
-                self._add_peer(addr)
-            msg = self._decode(raw, anc, flags, addr)
-            if msg is not None:
-                self.frames_received += 1
-                return msg, False
+            else:
+                if addr and addr not in self._peer_set and isinstance(addr, str):
+                    self._add_peer(addr)
+                msg = self._decode(raw, anc, flags, addr)
+                if msg is not None:
+                    self.frames_received += 1
+                    return msg, False
+            if deadline is not None:
+                wait = max(deadline - time.monotonic(), 0.0)
 
     def _decode(self, raw: bytes, anc: list[Any], flags: int, addr: Any) -> Message | None:
         """The message in a datagram, or None (counted) for a control or malformed datagram."""

@@ -1,0 +1,547 @@
+"""Every bus interface the HIL can run on, tested the same way (python-can's back-to-back style).
+
+One test class, parametrized over ``virtual``, ``hil_local``, ``udp_multicast`` and ``socketcan``
+on vcan0 (marker ``socketcan``: skipped where the kernel has no AF_CAN/vcan0). Each test gets a
+channel of its own (virtual and hil_local: a uuid channel; udp_multicast: its own port on the
+default group), so tests never hear each other. What an interface really does differently is
+written down in :class:`Iface` and asserted, not skipped: python-can's udp_multicast hands a node
+its own frames back (IP multicast loopback) and refuses ``receive_own_messages=True``.
+
+Then tests of hil_local alone: isolation of channels, stale socket files, malformed datagrams,
+a peer that does not read, and a second process on the same channel.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from hil import localbus
+from hil.bus import UDP_GROUP, free_udp_port
+from hil.localbus import HEADER, LocalBus
+
+RX_TIMEOUT_S = 2.0  # a frame that is coming arrives well within this (host stalls are < 20 ms)
+QUIET_S = 0.05  # how long "nothing more arrives" is checked for
+
+CHILD = r"""
+import json, sys
+import can
+spec = json.loads(sys.argv[1])
+mode = sys.argv[2]
+bus = can.Bus(**spec)
+print("READY", flush=True)
+try:
+    while True:
+        msg = bus.recv(10.0)
+        if msg is None:
+            break  # the parent is gone
+        if mode != "echo":
+            continue
+        if msg.arbitration_id == 0x7FF and not msg.is_extended_id:
+            break
+        bus.send(can.Message(arbitration_id=msg.arbitration_id + 1,
+                             is_extended_id=msg.is_extended_id,
+                             data=bytes(reversed(msg.data))))
+finally:
+    bus.shutdown()
+"""
+
+
+@dataclass
+class Iface:
+    """An interface under test and what it really does."""
+
+    name: str
+    echoes_own_frames: bool = False  # a node hears its own frames without asking for them
+    own_messages_unsupported: str = ""  # why receive_own_messages=True is refused, if it is
+    cross_process: bool = True
+    paced_sends: bool = True  # send(timeout>0) waits for room instead of losing the frame
+    spec: dict[str, Any] = field(default_factory=dict)  # can.Bus kwargs of this test's channel
+    opened: list[can.BusABC] = field(default_factory=list)
+
+    def open(self, **kwargs: Any) -> can.BusABC:
+        bus = can.Bus(**self.spec, **kwargs)
+        self.opened.append(bus)
+        return bus
+
+
+def _new_iface(name: str) -> Iface:
+    if name == "virtual":
+        return Iface(
+            name, cross_process=False, spec={"interface": name, "channel": uuid.uuid4().hex}
+        )
+    if name == "hil_local":
+        return Iface(name, spec={"interface": name, "channel": f"test-{uuid.uuid4().hex}"})
+    if name == "udp_multicast":
+        return Iface(
+            name,
+            echoes_own_frames=True,
+            paced_sends=False,
+            own_messages_unsupported="python-can's udp_multicast raises "
+            "CanInterfaceNotImplementedError for receive_own_messages=True",
+            spec={"interface": name, "channel": UDP_GROUP, "port": free_udp_port()},
+        )
+    assert name == "socketcan"
+    return Iface(name, spec={"interface": name, "channel": "vcan0"})
+
+
+@pytest.fixture(
+    params=[
+        "virtual",
+        "hil_local",
+        "udp_multicast",
+        pytest.param("socketcan", marks=pytest.mark.socketcan),
+    ]
+)
+def iface(request: pytest.FixtureRequest) -> Iterator[Iface]:
+    it = _new_iface(request.param)
+    yield it
+    for bus in it.opened:
+        bus.shutdown()
+
+
+def frame(arb: int, data: bytes = b"", ext: bool = False, **kw: Any) -> can.Message:
+    return can.Message(arbitration_id=arb, data=data, is_extended_id=ext, **kw)
+
+
+def assert_same(got: can.Message | None, sent: can.Message, is_rx: bool = True) -> None:
+    """The received frame is the sent one: id, id kind, flags, DLC and data."""
+    assert got is not None, f"nothing received for {sent}"
+    assert got.arbitration_id == sent.arbitration_id
+    assert got.is_extended_id == sent.is_extended_id
+    assert got.is_remote_frame == sent.is_remote_frame
+    assert got.is_error_frame == sent.is_error_frame
+    assert got.is_fd == sent.is_fd
+    assert got.dlc == sent.dlc
+    assert bytes(got.data) == bytes(sent.data)
+    assert got.is_rx == is_rx
+
+
+def drain_own(it: Iface, bus: can.BusABC, sent: can.Message) -> None:
+    """udp_multicast hands the sender its own frame back: take it (and check it is that one)."""
+    if it.echoes_own_frames:
+        assert_same(bus.recv(RX_TIMEOUT_S), sent)
+
+
+def recv_all(bus: can.BusABC, count: int) -> list[can.Message]:
+    """``count`` frames, then check that nothing more arrives within QUIET_S."""
+    out = []
+    for _ in range(count):
+        msg = bus.recv(RX_TIMEOUT_S)
+        assert msg is not None, f"only {len(out)} of {count} frames arrived"
+        out.append(msg)
+    extra = bus.recv(QUIET_S)
+    assert extra is None, f"unexpected extra frame {extra}"
+    return out
+
+
+def key(msg: can.Message) -> tuple[int, bool, bytes]:
+    return (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+
+def udp_drops(bus: can.BusABC) -> int:
+    """Datagrams the kernel dropped at this UDP socket (full receive buffer), /proc/net/udp."""
+    inode = os.fstat(bus.fileno()).st_ino
+    for name in ("/proc/net/udp", "/proc/net/udp6"):
+        with open(name) as f:
+            for line in f.readlines()[1:]:
+                cols = line.split()
+                if int(cols[9]) == inode:
+                    return int(cols[-1])
+    raise AssertionError("socket not found in /proc/net/udp")
+
+
+def start_child(spec: dict[str, Any], mode: str) -> subprocess.Popen[str]:
+    """A python process on the same bus; returns once it printed READY (bus open)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, json.dumps(spec), mode],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], 20.0)
+    line = proc.stdout.readline() if ready else ""
+    if line.strip() != "READY":
+        proc.kill()
+        _, err = proc.communicate(timeout=5)
+        pytest.fail(f"child did not start: {line!r} {err[-2000:]}")
+    return proc
+
+
+class TestBackToBack:
+    """Two or three nodes on one channel of each interface, against each other."""
+
+    def test_standard_and_extended_ids_both_ways(self, iface: Iface) -> None:
+        a, b = iface.open(), iface.open()
+        cases = [(0x000, False), (0x123, False), (0x7FF, False)]
+        cases += [(0x0, True), (0x123456, True), (0x1FFFFFFF, True)]
+        for arb, ext in cases:
+            for tx, rx in ((a, b), (b, a)):
+                msg = frame(arb, bytes([arb & 0xFF, 0x5A, 0xA5]), ext)
+                tx.send(msg)
+                assert_same(rx.recv(RX_TIMEOUT_S), msg)
+                drain_own(iface, tx, msg)
+
+    def test_dlc_0_to_8(self, iface: Iface) -> None:
+        a, b = iface.open(), iface.open()
+        for n in range(9):
+            msg = frame(0x100 + n, bytes((0x11 * (i + 1) + n) & 0xFF for i in range(n)))
+            a.send(msg)
+            got = b.recv(RX_TIMEOUT_S)
+            assert_same(got, msg)
+            assert got is not None and got.dlc == n
+            drain_own(iface, a, msg)
+
+    def test_remote_frames(self, iface: Iface) -> None:
+        a, b = iface.open(), iface.open()
+        for dlc, ext in ((0, False), (4, False), (8, True)):
+            msg = frame(0x200 + dlc, ext=ext, is_remote_frame=True, dlc=dlc)
+            a.send(msg)
+            got = b.recv(RX_TIMEOUT_S)
+            assert_same(got, msg)
+            assert got is not None and got.is_remote_frame and got.dlc == dlc
+            drain_own(iface, a, msg)
+
+    def test_timeout_returns_none_in_sane_time(self, iface: Iface) -> None:
+        a = iface.open()
+        t0 = time.monotonic()
+        assert a.recv(0.0) is None
+        assert a.recv(0.001) is None
+        t1 = time.monotonic()
+        assert a.recv(0.1) is None
+        t2 = time.monotonic()
+        assert t1 - t0 < 0.5
+        assert 0.09 <= t2 - t1 < 0.6
+
+    def test_timestamps_are_epoch_seconds_of_the_transfer(self, iface: Iface) -> None:
+        a, b = iface.open(), iface.open()
+        before = time.time()
+        a.send(frame(0x321, b"\x01"))
+        got = b.recv(RX_TIMEOUT_S)
+        after = time.time()
+        assert got is not None
+        assert before - 0.005 <= got.timestamp <= after + 0.005
+
+    def test_three_nodes_hear_the_other_two_and_not_themselves(self, iface: Iface) -> None:
+        nodes = [iface.open() for _ in range(3)]
+        sent = [frame(0x310 + i, bytes([i, 0xEE])) for i in range(3)]
+        for bus, msg in zip(nodes, sent, strict=True):
+            bus.send(msg)
+        for i, bus in enumerate(nodes):
+            expected = {key(m) for j, m in enumerate(sent) if j != i}
+            if iface.echoes_own_frames:
+                expected.add(key(sent[i]))  # what udp_multicast really does
+            got = recv_all(bus, len(expected))
+            assert {key(m) for m in got} == expected
+            assert all(m.is_rx for m in got)
+
+    def test_receive_own_messages(self, iface: Iface) -> None:
+        if iface.own_messages_unsupported:
+            with pytest.raises(can.CanInterfaceNotImplementedError):
+                iface.open(receive_own_messages=True)
+            pytest.skip(f"{iface.name}: {iface.own_messages_unsupported} (checked that it does)")
+        a = iface.open(receive_own_messages=True)
+        b = iface.open()
+        msg = frame(0x1ABCDE, b"\x01\x02\x03", ext=True)
+        a.send(msg)
+        assert_same(a.recv(RX_TIMEOUT_S), msg, is_rx=False)
+        assert_same(b.recv(RX_TIMEOUT_S), msg)
+        assert a.recv(QUIET_S) is None  # once, not twice
+        b.send(frame(0x55, b"\x09"))
+        assert_same(a.recv(RX_TIMEOUT_S), frame(0x55, b"\x09"))
+
+    def test_receive_filters_11_and_29_bit(self, iface: Iface) -> None:
+        filters = [
+            {"can_id": 0x120, "can_mask": 0x7F0, "extended": False},
+            {"can_id": 0x18FF0000, "can_mask": 0x1FFF0000, "extended": True},
+        ]
+        a, b = iface.open(), iface.open(can_filters=filters)
+        traffic = [
+            (frame(0x123, b"\x01"), True),
+            (frame(0x223, b"\x02"), False),  # other 11-bit id
+            (frame(0x123, b"\x03", ext=True), False),  # same number, but a 29-bit id
+            (frame(0x18FF1234, b"\x04", ext=True), True),
+            (frame(0x18FE1234, b"\x05", ext=True), False),
+            (frame(0x12F, b"\x06"), True),
+        ]
+        for msg, _ in traffic:
+            a.send(msg)
+        got = recv_all(b, 3)
+        assert [key(m) for m in got] == [key(m) for m, passes in traffic if passes]
+
+    def test_order_kept_in_a_burst_of_500(self, iface: Iface) -> None:
+        a, b = iface.open(), iface.open()
+        count = 500
+        got: list[can.Message] = []
+
+        def reader() -> None:
+            while len(got) < count:
+                msg = b.recv(RX_TIMEOUT_S)
+                if msg is None:
+                    return
+                got.append(msg)
+
+        t = threading.Thread(target=reader)
+        t.start()
+        try:
+            for k in range(count):
+                # a positive timeout: wait for room in the receiver's queue (python-can's meaning)
+                a.send(frame(0x400, k.to_bytes(2, "big") + b"\xc3"), timeout=1.0)
+        finally:
+            t.join(10.0)
+        seq = [int.from_bytes(m.data[:2], "big") for m in got]
+        assert all(m.arbitration_id == 0x400 and m.data[2] == 0xC3 for m in got)
+        if iface.paced_sends:
+            assert seq == list(range(count))
+        else:
+            # udp_multicast's send does not wait for the receiver: a reader that falls behind
+            # (the GIL, a busy host) loses frames in the kernel, silently. The order of what
+            # arrives is kept, and every missing frame is one the kernel counted as dropped.
+            assert seq == sorted(set(seq))
+            assert count - len(seq) == udp_drops(b)
+
+    def test_late_joiner_hears_what_is_sent_after_it_joined(self, iface: Iface) -> None:
+        a, b = iface.open(), iface.open()
+        first = frame(0x500, b"\x01")
+        a.send(first)
+        assert_same(b.recv(RX_TIMEOUT_S), first)
+        drain_own(iface, a, first)
+        c = iface.open()  # joins now; a sends at once, without receiving anything first
+        second = frame(0x501, b"\x02")
+        a.send(second)
+        assert_same(c.recv(RX_TIMEOUT_S), second)
+        assert_same(b.recv(RX_TIMEOUT_S), second)
+        drain_own(iface, a, second)
+        third = frame(0x502, b"\x03")
+        c.send(third)  # and the others hear the newcomer at once
+        assert_same(a.recv(RX_TIMEOUT_S), third)
+        assert_same(b.recv(RX_TIMEOUT_S), third)
+
+    def test_node_shut_down_does_not_disturb_the_others(self, iface: Iface) -> None:
+        a, b, c = iface.open(), iface.open(), iface.open()
+        c.shutdown()
+        for k in range(5):
+            msg = frame(0x600 + k, bytes([k]))
+            a.send(msg)
+            assert_same(b.recv(RX_TIMEOUT_S), msg)
+            drain_own(iface, a, msg)
+            reply = frame(0x680 + k, bytes([k, k]))
+            b.send(reply)
+            assert_same(a.recv(RX_TIMEOUT_S), reply)
+            drain_own(iface, b, reply)
+
+    def test_node_whose_process_is_killed_does_not_disturb_the_others(self, iface: Iface) -> None:
+        if not iface.cross_process:
+            pytest.skip(f"{iface.name} connects the buses of one process only")
+        a, b = iface.open(), iface.open()
+        child = start_child(iface.spec, "idle")
+        try:
+            hello = frame(0x700, b"\x00")
+            a.send(hello)  # the child is a peer now (it hears this)
+            assert_same(b.recv(RX_TIMEOUT_S), hello)
+            drain_own(iface, a, hello)
+        finally:
+            child.send_signal(signal.SIGKILL)
+            child.wait(10)
+        for k in range(5):
+            msg = frame(0x701 + k, bytes([k]))
+            a.send(msg)
+            assert_same(b.recv(RX_TIMEOUT_S), msg)
+            drain_own(iface, a, msg)
+        if iface.name == "hil_local":
+            assert isinstance(a, LocalBus)
+            assert a.stats()["stale_removed"] == 1
+            assert len(a.peers) == 1
+
+
+# ---------------------------------------------------------------------------- hil_local only
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"test-{uuid.uuid4().hex}"
+
+
+@pytest.fixture
+def local(channel: str) -> Iterator[Callable[..., LocalBus]]:
+    opened: list[LocalBus] = []
+
+    def make(**kwargs: Any) -> LocalBus:
+        bus = LocalBus(kwargs.pop("channel", channel), **kwargs)
+        opened.append(bus)
+        return bus
+
+    yield make
+    for bus in opened:
+        bus.shutdown()
+
+
+def test_hil_local_is_registered_with_python_can(channel: str) -> None:
+    bus = can.Bus(interface="hil_local", channel=channel, bitrate=500000)
+    try:
+        assert isinstance(bus, LocalBus)
+        assert bus.bitrate == 500000 and "500000" in bus.channel_info
+        assert bus.fileno() >= 0
+        assert bus.state == can.BusState.ACTIVE
+        st = Path(bus.path).parent.stat()
+        assert st.st_mode & 0o777 == 0o700
+        assert len(os.fsencode(bus.path)) <= localbus.SUN_PATH_MAX
+        assert bus.timestamp_source in ("kernel SO_TIMESTAMPNS", "sender time.time()")
+    finally:
+        bus.shutdown()
+    assert not Path(bus.path).exists()
+    assert not Path(bus.path).parent.exists()  # the last node removes the channel directory
+
+
+def test_hil_local_two_channels_are_isolated(local: Callable[..., LocalBus]) -> None:
+    a1, b1 = local(channel="iso-1-" + uuid.uuid4().hex[:8]), None
+    b1 = local(channel=a1.channel)
+    a2 = local(channel="iso-2-" + uuid.uuid4().hex[:8])
+    b2 = local(channel=a2.channel)
+    a1.send(frame(0x11, b"one"))
+    a2.send(frame(0x22, b"two"))
+    assert [key(m) for m in recv_all(b1, 1)] == [(0x11, False, b"one")]
+    assert [key(m) for m in recv_all(b2, 1)] == [(0x22, False, b"two")]
+    assert a1.recv(QUIET_S) is None and a2.recv(0) is None
+
+
+def test_hil_local_long_and_odd_channel_names(local: Callable[..., LocalBus]) -> None:
+    name = "a/very long channel name with spaces and / slashes " * 4
+    a, b = local(channel=name), local(channel=name)
+    assert len(os.fsencode(a.path)) <= localbus.SUN_PATH_MAX
+    a.send(frame(0x33, b"x"))
+    assert_same(b.recv(RX_TIMEOUT_S), frame(0x33, b"x"))
+    other = local(channel=name + "!")
+    assert Path(other.path).parent != Path(a.path).parent
+    for bad in ("", "   ", "bad\x00name", "tab\tname"):
+        with pytest.raises(can.CanInitializationError, match="unusable"):
+            LocalBus(bad)
+    with pytest.raises(can.CanInitializationError, match="must be a string"):
+        LocalBus(["no"])
+
+
+def test_hil_local_unusable_directory_is_a_clear_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.raises(can.CanInitializationError, match="not a directory"):
+        LocalBus("x", socket_dir=blocker)
+    with pytest.raises(can.CanInitializationError, match="parent does not exist"):
+        LocalBus("x", socket_dir=tmp_path / "missing" / "deeper")
+    with pytest.raises(can.CanInitializationError, match="108|107|shorter"):
+        LocalBus("x", socket_dir=tmp_path / ("d" * 100))
+
+
+def test_hil_local_stale_socket_file_is_removed_without_error(
+    local: Callable[..., LocalBus],
+) -> None:
+    a = local()
+    stale_path = Path(a.path).parent / "999999-deadbeef"
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(str(stale_path))
+    s.close()  # like a killed process: the file stays, nobody listens
+    b = local()  # finds it when it scans at start, its join datagram is refused
+    assert not stale_path.exists()
+    assert b.stats()["stale_removed"] == 1
+    msg = frame(0x44, b"ok")
+    b.send(msg)
+    assert_same(a.recv(RX_TIMEOUT_S), msg)
+    assert a.peers == [b.path] and b.peers == [a.path]
+
+
+def test_hil_local_malformed_datagrams_are_counted_and_dropped(
+    local: Callable[..., LocalBus],
+) -> None:
+    a = local()
+    t = time.time()
+    bad = [
+        b"",
+        b"\x01\x00",  # shorter than the header
+        HEADER.pack(2, 0, 1, 0x10, t) + b"\x00",  # unknown version
+        HEADER.pack(1, 0, 3, 0x10, t) + b"\x00",  # DLC says 3, 1 byte follows
+        HEADER.pack(1, 0, 9, 0x10, t) + bytes(9),  # 9 bytes on classic CAN
+        HEADER.pack(1, 0, 1, 0x800, t) + b"\x00",  # 11-bit id out of range
+        HEADER.pack(1, 0x01, 1, 0x20000000, t) + b"\x00",  # 29-bit id out of range
+        HEADER.pack(1, 0x40, 1, 0x10, t) + b"\x00",  # unknown flag
+        HEADER.pack(1, 0x02, 2, 0x10, t) + b"\x00\x00",  # remote frame with data
+        HEADER.pack(1, 0x80, 0, 1, t) + b"\x00",  # control datagram with data
+        HEADER.pack(1, 0, 8, 0x10, t) + bytes(80),  # longer than any frame (truncated)
+    ]
+    good = HEADER.pack(1, 0, 2, 0x10, t) + b"\xbe\xef"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as raw:
+        for d in bad[:6]:  # (the socket's queue holds 11 datagrams)
+            raw.sendto(d, socket.MSG_DONTWAIT, a.path)
+        assert a.recv(0) is None  # only bad ones: nothing, and no exception
+        assert a.stats()["dropped_malformed"] == 6
+        for d in bad[6:]:
+            raw.sendto(d, socket.MSG_DONTWAIT, a.path)
+        raw.sendto(good, socket.MSG_DONTWAIT, a.path)
+    got = a.recv(RX_TIMEOUT_S)  # the valid frame behind the bad ones
+    assert_same(got, frame(0x10, b"\xbe\xef"))
+    assert a.stats()["dropped_malformed"] == len(bad)
+    assert a.recv(0) is None
+
+
+def test_hil_local_send_never_blocks_on_a_peer_that_does_not_read(
+    local: Callable[..., LocalBus],
+) -> None:
+    a, deaf = local(), local()
+    sends = 100
+    worst_s = 0.0
+    for k in range(sends):
+        t0 = time.perf_counter()
+        a.send(frame(0x50, k.to_bytes(2, "big")))
+        worst_s = max(worst_s, time.perf_counter() - t0)
+    assert worst_s < 0.05  # a blocked send would wait forever; host stalls stay below this
+    dropped = a.stats()["dropped_full"]
+    qlen = localbus.max_dgram_qlen()
+    if qlen is not None:
+        assert dropped == sends - (qlen + 1)
+    assert 0 < dropped < sends
+    # the frames that fit are the first ones, in order
+    kept = [int.from_bytes(m.data, "big") for m in recv_all(deaf, sends - dropped)]
+    assert kept == list(range(sends - dropped))
+    # a positive timeout waits for room, then gives up with an error (and counts the drop)
+    for k in range(sends - dropped):
+        a.send(frame(0x51, bytes([k])))
+    t0 = time.monotonic()
+    with pytest.raises(can.CanOperationError, match="full queue"):
+        a.send(frame(0x52), timeout=0.05)
+    assert 0.04 <= time.monotonic() - t0 < 1.0
+    assert a.stats()["dropped_full"] == dropped + 1
+
+
+def test_hil_local_frames_both_ways_with_another_process(channel: str) -> None:
+    bus = LocalBus(channel)
+    child = start_child({"interface": "hil_local", "channel": channel}, "echo")
+    try:
+        for k in range(50):
+            ext = bool(k % 2)
+            msg = frame(0x1000 + k if ext else 0x100 + k, bytes([k, 1, 2, 3, 4, 5, 6, k]), ext)
+            bus.send(msg)
+            got = bus.recv(RX_TIMEOUT_S)
+            echo = frame(msg.arbitration_id + 1, bytes(reversed(msg.data)), ext)
+            assert_same(got, echo)
+        bus.send(frame(0x7FF))  # stop
+        assert child.wait(10) == 0
+        assert bus.recv(QUIET_S) is None
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(5)
+        bus.shutdown()
