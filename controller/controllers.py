@@ -148,6 +148,24 @@ class Controller:
         return float(self._s[kernels.S_ERROR])
 
     @property
+    def reference_m(self) -> float:
+        """The reference position yd of the last step."""
+        return float(self._s[kernels.S_YD])
+
+    def reference(self, t_s: float) -> tuple[float, float, float, float]:
+        """The trajectory's (position, velocity, acceleration, jerk) at t_s (compiled for the
+        built-in trajectories)."""
+        if self._traj is not None:
+            r = reference_kernel(self._traj, float(t_s))
+            return float(r[0]), float(r[1]), float(r[2]), float(r[3])
+        return self.trajectory.reference(t_s)
+
+    @property
+    def velocity_estimate_mps(self) -> float:
+        """x2_hat (0 without an observer)."""
+        return float(self._s[kernels.S_Z + 1])
+
+    @property
     def started(self) -> bool:
         return bool(self._s[kernels.S_STARTED])
 

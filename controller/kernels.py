@@ -86,7 +86,8 @@ S_ERROR = 9  # y - yd at the last step, m
 S_STARTED = 10  # 0/1
 S_INTEGRAL = 11  # PID error integral, m s
 S_E_PREV = 12  # PID previous error, m
-N_S = 13
+S_YD = 13  # the reference position of the last step, m
+N_S = 14
 
 #: Floor on the orifice pressure drop inside g1 (Pa). g1 -> 0 when the estimated load pressure
 #: approaches the supply, and u1 = (...)/g1 would blow up; the floor bounds the model gain's
@@ -393,6 +394,7 @@ def step(
 
     The caller guarantees finite inputs (the Python API raises InvalidInput first)."""
     kind = int(c[C_KIND])
+    s[S_YD] = yd
     if kind == PID:
         _pid(p, c, s, y, yd)
     elif kind == SMC:

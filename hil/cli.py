@@ -66,7 +66,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         wire.codec  # noqa: B018 - load the profile now: a bad profile fails before any run
         kwargs = {"quantisation": wire.quantisation()}
     jobs: list[Job] = [(n, scenario, config, kwargs) for n in names]
-    results = run_many(jobs, _workers(args), label=lambda j: j[0].upper())
+    # compiled, a 10 s run takes ~0.1 s: a process pool costs more than it saves for a handful
+    workers = _workers(args) if args.jobs else 1
+    results = run_many(jobs, workers, label=lambda j: j[0].upper())
     summary = build_summary(
         results,
         {
@@ -222,7 +224,13 @@ def build_parser() -> argparse.ArgumentParser:
         "device profile (default profile: default), for a like-for-like comparison with hil run",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    p.add_argument("--jobs", type=int, default=0, help="parallel workers (default: one per CPU)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=0,
+        help="parallel worker processes (default: 1; compiled runs are faster than a pool's "
+        "start-up)",
+    )
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser(
@@ -319,6 +327,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except HilError as exc:
+        if type(exc).__name__ == "Interrupted":
+            print(f"hil {args.command}: interrupted ({exc})", file=sys.stderr)
+            return 130
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -27,11 +27,69 @@ from hil.frames import (
     encode_command,
     position_from_fields,
 )
-from hil.plant_node import Counters
-from hil.supervision import USABLE, RateLimitedLog, StreamSupervisor, TrustPolicy
+from hil.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
 from plant_emulator.errors import InvalidInput, ParameterError
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
+
+#: Columns of the controller's per-sample record, in order.
+RECORD_COLUMNS = (
+    "k",
+    "rx_ns",
+    "controller_compute_ns",
+    "y_meas_m",
+    "yd_m",
+    "u1_v",
+    "u2_v",
+    "x1_hat_m",
+    "x2_hat_mps",
+    "x3_hat_mps2",
+    "x4_hat_mps3",
+    "d1_hat_mps2",
+    "tx_ns",
+    "handling_ns",
+)
+_INT_COLUMNS = ("k", "rx_ns", "controller_compute_ns", "tx_ns", "handling_ns")
+#: Events kept in memory (a flapping fault must not grow the list without bound).
+MAX_EVENTS = 10_000
+
+
+class Recording:
+    """A preallocated ring of per-sample rows: constant memory however long the run.
+
+    ``capacity`` rows are kept; older ones are overwritten (``dropped`` counts them). Writing a
+    row is a few array stores; reading it back is one vectorised copy, no per-row Python.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ParameterError(f"recording capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self.table = np.full((capacity, len(RECORD_COLUMNS)), np.nan)
+        self.rows = 0  # rows ever written
+
+    @property
+    def dropped(self) -> int:
+        return max(0, self.rows - self.capacity)
+
+    def row(self) -> np.ndarray:
+        """The next row to fill (a view)."""
+        r = self.table[self.rows % self.capacity]
+        self.rows += 1
+        return r
+
+    def last(self) -> np.ndarray | None:
+        return None if self.rows == 0 else self.table[(self.rows - 1) % self.capacity]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n = min(self.rows, self.capacity)
+        start = self.rows % self.capacity if self.rows > self.capacity else 0
+        table = np.roll(self.table, -start, axis=0)[:n]
+        out = {name: table[:, i].copy() for i, name in enumerate(RECORD_COLUMNS)}
+        for name in _INT_COLUMNS:
+            col = np.nan_to_num(out[name], nan=0.0)
+            out[name] = col.astype(np.int64)
+        return out
 
 
 @dataclass(frozen=True)
@@ -82,6 +140,7 @@ class ControllerNode:
         samples: int | None = None,
         status_every: int = 10,
         safety: ControllerSafety | None = None,
+        record_samples: int | None = None,
     ) -> None:
         self.controller = controller
         self.codec = codec
@@ -118,9 +177,10 @@ class ControllerNode:
         self._prev_y: float | None = None
         self._implausible = 0
         self.valve_fault_seen = False
-        # one tuple per answered sample, turned into arrays by arrays(): cheap in the loop
-        self._log: list[tuple[float, ...]] = []
-        self._tx: dict[int, int] = {}
+        # one row per answered sample in a preallocated ring: constant memory (default: the whole
+        # run when its length is known, else the last 60 s)
+        capacity = record_samples or samples or round(60.0 / period_s)
+        self.recording = Recording(capacity)
         self._post: tuple[int, int, int, int, float, float, float, float] | None = None
         self.answered = 0
 
@@ -139,7 +199,7 @@ class ControllerNode:
         self.first_seen.setdefault("fault", max(self.k, 0) * self.period_s)
         if self.state != "FAULT":
             self.counters.add("faults")
-            self.events.append((t_ns, self.k * self.period_s, f"FAULT: {reason}"))
+            self._add_event(t_ns, self.k * self.period_s, f"FAULT: {reason}")
             self.log.event(
                 "FAULT",
                 f"t={self.k * self.period_s:.3f} s: {reason}; safe command "
@@ -148,6 +208,12 @@ class ControllerNode:
         self.state = "FAULT"
         self.fault_reason = reason
         self._good_in_fault = 0
+
+    def _add_event(self, t_ns: int, t_s: float, what: str) -> None:
+        if len(self.events) < MAX_EVENTS:
+            self.events.append((t_ns, t_s, what))
+        else:
+            self.counters.add("events_not_kept")
 
     def _safe_frames(self, sample: int) -> list[Frame]:
         cmd = ValveCommand(sample % 65536, 0.0, self.controller.model.u2_min_v, Mode.HOLD)
@@ -271,10 +337,8 @@ class ControllerNode:
             self._same_count += d
         else:
             self._same_count = 0
-        moving = (
-            abs(self.controller.trajectory.reference(k * self.period_s)[1]) > s.freeze_speed_mps
-        )
-        moving = moving or abs(self.controller.estimates().get("x2_mps", 0.0)) > s.freeze_speed_mps
+        moving = abs(self.controller.reference(k * self.period_s)[1]) > s.freeze_speed_mps
+        moving = moving or abs(self.controller.velocity_estimate_mps) > s.freeze_speed_mps
         if self._same_count >= s.freeze_samples and moving and self.state != "FAULT":
             self.counters.add("sensor_freeze_detected")
             self.first_seen.setdefault("sensor_freeze", k * self.period_s)
@@ -322,8 +386,8 @@ class ControllerNode:
             )
             return frames
         self.controller.reset()
-        self.events.append(
-            (t_rx_ns, k * self.period_s, f"re-armed after {self._good_in_fault} good positions")
+        self._add_event(
+            t_rx_ns, k * self.period_s, f"re-armed after {self._good_in_fault} good positions"
         )
         self.log.event(
             "re-armed",
@@ -335,10 +399,12 @@ class ControllerNode:
         return self._answer(k, sample, y, t_rx_ns)
 
     def _answer(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:
-        start = time.perf_counter_ns()
         t = k * self.period_s
+        compute = 0
         try:
+            start = time.perf_counter_ns()
             u1, u2 = self.controller.step(t, y)
+            compute = time.perf_counter_ns() - start  # the control law alone
             if (y >= self.soft_max_m and u1 > 0.0) or (y <= self.soft_min_m and u1 < 0.0):
                 self.counters.add("soft_limit_clamps")  # never drive further out of the stroke
                 u1 = 0.0
@@ -349,7 +415,6 @@ class ControllerNode:
             u1, u2 = 0.0, self.controller.model.u2_min_v
             frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.HOLD))
             self.state = "HOLD"
-        compute = time.perf_counter_ns() - start
         self.last_sample, self.k = sample, k
         self._last_frames = frames
         self.answered += 1
@@ -366,24 +431,21 @@ class ControllerNode:
         if post is None:
             return []
         k, sample, t_rx_ns, compute, y, t, u1, u2 = post
-        self._tx[k] = t_tx_ns
-        z = self.controller.estimates()
-        self._log.append(
-            (
-                k,
-                t_rx_ns,
-                compute,
-                y,
-                self.controller.trajectory.reference(t)[0],
-                u1,
-                u2,
-                z.get("x1_m", math.nan),
-                z.get("x2_mps", math.nan),
-                z.get("x3_mps2", math.nan),
-                z.get("x4_mps3", math.nan),
-                z.get("d1_mps2", math.nan),
-            )
-        )
+        row = self.recording.row()
+        row[0] = k
+        row[1] = t_rx_ns
+        row[2] = compute
+        row[3] = y
+        row[4] = self.controller.reference(t)[0]
+        row[5] = u1
+        row[6] = u2
+        z = self.controller.arrays[3]
+        if self.controller.observer is not None:
+            row[7:12] = z[0:5]
+        else:
+            row[7:12] = math.nan
+        row[12] = t_tx_ns
+        row[13] = t_tx_ns - t_rx_ns if t_tx_ns else 0
         return self._status(k, sample)
 
     def _status(self, k: int, sample: int) -> list[Frame]:
@@ -416,32 +478,16 @@ class ControllerNode:
             "e2e": dict(self.supervisor.counts),
             "events": self.events,
             "fault_reason": self.fault_reason,
+            "recorded": min(self.recording.rows, self.recording.capacity),
+            "recording_dropped": self.recording.dropped,
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded samples (the last ``capacity`` of them), one array per column."""
         self.after_send()
-        names = (
-            "k",
-            "rx_ns",
-            "controller_compute_ns",
-            "y_meas_m",
-            "yd_m",
-            "u1_v",
-            "u2_v",
-            "x1_hat_m",
-            "x2_hat_mps",
-            "x3_hat_mps2",
-            "x4_hat_mps3",
-            "d1_hat_mps2",
-        )
-        table = np.array(self._log, dtype=float).reshape(-1, len(names))
-        order = np.argsort(table[:, 0], kind="stable")
-        table = table[order]
-        out = {name: table[:, i] for i, name in enumerate(names)}
-        for name in ("k", "rx_ns", "controller_compute_ns"):
-            out[name] = table[:, names.index(name)].astype(np.int64)
-        out["tx_ns"] = np.array([self._tx.get(int(k), 0) for k in out["k"]], dtype=np.int64)
-        return out
+        out = self.recording.arrays()
+        order = np.argsort(out["k"], kind="stable")
+        return {name: col[order] for name, col in out.items()}
 
 
 Sender = Callable[[Frame], None]
@@ -461,8 +507,12 @@ def run_controller(
     settings: ControllerRunSettings,
     stop: Callable[[], bool] = lambda: False,
     now_ns: Callable[[], int] = time.monotonic_ns,
+    idle: Callable[[], None] | None = None,
 ) -> str:
-    """Serve position frames until done, idle, or told to stop. Returns why it stopped."""
+    """Serve position frames until done, idle, or told to stop. Returns why it stopped.
+
+    Per frame: receive (blocking), decode and check, step, encode, send; then the bookkeeping
+    (record, status frames) and ``idle()`` (the bus's deferred statistics), after the command."""
     last_rx = now_ns()
     while not stop():
         wait = 0.05
@@ -481,10 +531,13 @@ def run_controller(
         commands = node.on_frame(f, t)
         if commands:
             last_rx = t
+            t_tx = now_ns()  # handed to the bus now
             for c in commands:
                 send(c)
-            for s in node.after_send(now_ns()):
+            for s in node.after_send(t_tx):
                 send(s)
+            if idle is not None:
+                idle()
             if node.done:
                 return "done"
     return "stopped"

@@ -1,5 +1,11 @@
 """The runner's side of a bus: send and receive :class:`Frame` objects, count what goes wrong,
-and keep a record of every frame for a standard log file (candump ``.log``, BLF, ASC)."""
+and log every frame to a standard file (candump ``.log``, BLF, ASC).
+
+Lean by design: ``send`` and ``recv`` do only the bus call and append one tuple to a pending list;
+the bookkeeping (frames per ID, exact stuffed bits, the log file) happens in :meth:`BusPort.flush`,
+which the runners call after the command is out. Memory stays bounded whatever the run's length:
+nothing per frame is kept beyond the next flush (the log is streamed to its file).
+"""
 
 from __future__ import annotations
 
@@ -16,8 +22,7 @@ from hil.bus import to_message
 from hil.canbits import frame_bits
 from hil.codec import Frame
 from hil.errors import BusError
-from hil.plant_node import Counters
-from hil.supervision import RateLimitedLog
+from hil.supervision import Counters, RateLimitedLog
 
 #: Consecutive send or receive failures after which the bus counts as down.
 MAX_CONSECUTIVE_SEND_ERRORS = 50
@@ -50,6 +55,7 @@ class BusPort:
         wire_bitrate: int | None = None,
         now_ns: Callable[[], int] = time.monotonic_ns,
         wait_until_ns: Callable[[int], None] | None = None,
+        log_path: Path | None = None,
     ) -> None:
         self.bus = bus
         self.wire_bitrate = wire_bitrate
@@ -60,11 +66,18 @@ class BusPort:
         self.wire_wait_ns = 0  # total delay the model added
         self.counters = Counters()
         self.channel_name = channel_name
-        self._record_log = record
-        # every frame seen, for the log and the exact bit count (computed after the run: counting
-        # stuff bits costs ~25 us a frame in Python, too much for the loop)
-        self._record: list[tuple[int, Frame, bool]] = []
+        # frames since the last flush: (monotonic ns, frame, received?)
+        self._pending: list[tuple[int, Frame, bool]] = []
         self._epoch_offset = time.time() - time.monotonic_ns() / 1e9
+        self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._bits = {False: 0, True: 0}
+        self._by_id: dict[int, int] = {}
+        self.log_frames = 0
+        self.log_path = log_path if record else None
+        self._writer: Any = None
+        if self.log_path is not None:
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = can.Logger(str(self.log_path))  # .log candump, .blf, .asc, ...
         self._send_errors_in_row = 0
         self._recv_errors_in_row = 0
         self._last_rx_timestamp: float | None = None
@@ -94,7 +107,7 @@ class BusPort:
             self._wire_free_ns = start + self._wire_ns(frame)
         self._recent_tx.append((frame.arbitration_id, frame.data))
         self.frames_tx += 1
-        self._record.append((time.monotonic_ns(), frame, False))
+        self._pending.append((time.monotonic_ns(), frame, False))
 
     def _wire_ns(self, frame: Frame) -> int:
         assert self.wire_bitrate
@@ -102,8 +115,32 @@ class BusPort:
         return bits * 1_000_000_000 // self.wire_bitrate
 
     def recv(self, timeout_s: float) -> Frame | None:
-        if not self.wire_bitrate:
-            return self._recv(timeout_s)
+        """The next frame within ``timeout_s`` (blocking in the kernel), or None."""
+        got = self.recv_stamped(timeout_s)
+        return None if got is None else got[0]
+
+    def recv_stamped(self, timeout_s: float) -> tuple[Frame, int] | None:
+        """The next frame and its arrival time (monotonic ns), or None.
+
+        The arrival time is the interface's receive stamp (``Message.timestamp``: the kernel's
+        on SocketCAN, udp_multicast and hil_local) converted to CLOCK_MONOTONIC, so a frame that
+        waited in the socket while this process was descheduled keeps the time it arrived; where
+        an interface gives no usable stamp (0, in the future, or over a second old), the time it
+        was read. With the wire-time model, the time the modelled bus delivered it."""
+        if self.wire_bitrate:
+            frame = self._recv_wire(timeout_s)
+            return None if frame is None else (frame, self._now_ns())
+        msg = self._recv_msg(timeout_s)
+        if msg is None:
+            return None
+        frame, ts = msg
+        now = time.monotonic_ns()
+        t = round(ts * 1e9) - self._epoch_offset_ns if ts else now
+        if not now - 1_000_000_000 < t <= now:
+            t = now
+        return frame, t
+
+    def _recv_wire(self, timeout_s: float) -> Frame | None:
         deadline = self._now_ns() + int(max(timeout_s, 0.0) * 1e9)
         while True:
             if self._held and self._held[0][0] <= self._now_ns():
@@ -126,6 +163,10 @@ class BusPort:
                 self._wait_until_ns(min(self._held[0][0], self._now_ns() + 20_000))
 
     def _recv(self, timeout_s: float) -> Frame | None:
+        got = self._recv_msg(timeout_s)
+        return None if got is None else got[0]
+
+    def _recv_msg(self, timeout_s: float) -> tuple[Frame, float] | None:
         try:
             msg = self.bus.recv(timeout=max(timeout_s, 0.0))
         except (can.CanError, OSError, ValueError) as exc:
@@ -171,40 +212,48 @@ class BusPort:
             self.counters.add("own_echo")
             return None
         self.frames_rx += 1
-        self._record.append((time.monotonic_ns(), frame, True))
-        return frame
+        self._pending.append((time.monotonic_ns(), frame, True))
+        return frame, float(msg.timestamp or 0.0)
 
-    def write_log(self, path: Path) -> int:
-        """Write the record with python-can's writer for the file's extension; returns frames."""
-        if not self._record_log:
-            return 0
+    def flush(self) -> None:
+        """The deferred bookkeeping of the frames since the last call: counts per ID, exact
+        stuffed bits, and the log file. Call it when nothing is urgent (after the command)."""
+        pending, self._pending = self._pending, []
+        writer = self._writer
         offset = self._epoch_offset
-        with can.Logger(str(path)) as writer:  # .log -> candump format, .blf, .asc, .csv ...
-            for ts, frame, is_rx in self._record:
+        for ts, f, is_rx in pending:
+            self._bits[is_rx] += frame_bits(f.arbitration_id, f.data, f.is_extended_id)
+            self._by_id[f.arbitration_id] = self._by_id.get(f.arbitration_id, 0) + 1
+            if writer is not None:
                 writer.on_message_received(
                     can.Message(
                         timestamp=ts / 1e9 + offset,
-                        arbitration_id=frame.arbitration_id,
-                        data=frame.data,
-                        is_extended_id=frame.is_extended_id,
+                        arbitration_id=f.arbitration_id,
+                        data=f.data,
+                        is_extended_id=f.is_extended_id,
                         is_rx=is_rx,
                         channel=self.channel_name,
                     )
                 )
-        return len(self._record)
+                self.log_frames += 1
+
+    def close_log(self) -> int:
+        """Flush and close the log file; returns the number of frames it holds."""
+        self.flush()
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.stop()
+            self._writer = None
+        return self.log_frames
 
     def stats(self) -> dict[str, Any]:
-        bits = {False: 0, True: 0}
-        by_id: dict[int, int] = {}
-        for _, f, is_rx in self._record:
-            bits[is_rx] += frame_bits(f.arbitration_id, f.data, f.is_extended_id)
-            by_id[f.arbitration_id] = by_id.get(f.arbitration_id, 0) + 1
+        self.flush()
         return {
             "frames_tx": self.frames_tx,
             "frames_rx": self.frames_rx,
-            "bits_tx": bits[False],
-            "bits_rx": bits[True],
-            "frames_by_id": {f"0x{k:X}": v for k, v in sorted(by_id.items())},
+            "bits_tx": self._bits[False],
+            "bits_rx": self._bits[True],
+            "frames_by_id": {f"0x{k:X}": v for k, v in sorted(self._by_id.items())},
             "counters": dict(self.counters.counts),
             "wire_model_bitrate": self.wire_bitrate,
             "wire_wait_ns": self.wire_wait_ns,
@@ -212,4 +261,6 @@ class BusPort:
 
     def close(self) -> None:
         with contextlib.suppress(Exception):  # shutting down must never raise
+            self.close_log()
+        with contextlib.suppress(Exception):
             self.bus.shutdown()

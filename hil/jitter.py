@@ -155,7 +155,7 @@ def cmd_jitter(args: argparse.Namespace) -> int:
         )
         sub = run_one(args.controller, a, bus_cfg, scenario, out / label)
         _, pres, cres, plant, ctrl = load_run(sub, args.controller, scenario)
-        t = timing_section(plant, ctrl, pres, scenario)
+        t = timing_section(plant, ctrl, pres, scenario, cres)
         b = bus_section(bus_cfg, pres, cres, scenario)
         t["bus_load_pct"] = b["load_pct"]
         t["bus"] = b

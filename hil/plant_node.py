@@ -2,9 +2,27 @@
 
 :class:`PlantEmulator` is the participant: it turns the plant state into sensor and telemetry
 frames, takes command frames, and advances the physics one sample at a time with the command
-schedule it received (zero-order hold, switching at the moment a command arrived). It does no I/O.
-:func:`run_plant` is the runner: it reads the bus, steps the emulator and writes the bus, either
-on the wall clock (``realtime``) or waiting for each answer (``lockstep``).
+schedule it received (zero-order hold, switching at the first integrator sub-step boundary after a
+command arrived). It does no I/O. :func:`run_plant` is the runner: it reads the bus, steps the
+emulator and writes the bus, either on the wall clock (``realtime``) or waiting for each answer
+(``lockstep``).
+
+Realtime loop, per sample k (deadline D_k on an absolute grid):
+
+1. wait for D_k in a blocking receive (frames that arrive meanwhile are taken: late answers);
+2. if the emulator itself woke late (it was descheduled: a host stall), the catch-up policy
+   applies; the default ``slip`` moves the grid by that lateness, so plant time pauses and
+   nothing is integrated with a stale command because the emulator was late (counted as slips);
+3. send the pre-encoded sensor frame of sample k, then telemetry;
+4. wait for the answer in a blocking receive until D_k + T; a frame's arrival time is its
+   receive time stamp (kernel or sender, python-can's ``Message.timestamp``) where the interface
+   gives one, so a frame that waited in the socket while the emulator was stalled still counts at
+   the time it arrived;
+5. integrate [t_k, t_k+1) in one compiled call per command segment (the answer switches in at the
+   sub-step boundary after its arrival), record, encode the sensor frame of k+1.
+
+Lateness of the controller or the bus (an answer that arrives after D_k + T) is a missed sample
+and feeds the valve watchdog: that is what a HIL test is for.
 """
 
 from __future__ import annotations
@@ -19,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from controller.controllers import ControllerConfig
-from hil.clock import NS, Clock, MonotonicClock, Schedule
+from hil.clock import NS, POLICIES, Clock, MonotonicClock, Schedule
 from hil.codec import Codec, Frame, sample_delta
 from hil.e2e import E2EStatus
 from hil.errors import DecodeError, EncodeError, PeerTimeout
@@ -34,11 +52,13 @@ from hil.frames import (
 )
 from hil.plant_faults import PlantFaults
 from hil.sim import PlantRecorder, Scenario
-from hil.supervision import USABLE, RateLimitedLog, StreamSupervisor, TrustPolicy
+from hil.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
+from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import ParameterError
-from plant_emulator.integrator import rk4_step
+from plant_emulator.hydraulics import params_array
 from plant_emulator.model import N_POWER, POWER_INDEX
-from plant_emulator.params import PlantParams
+
+__all__ = ["Counters", "PlantEmulator", "PlantRunSettings", "ValveSafety", "run_plant"]
 
 MODES = ("realtime", "lockstep")
 
@@ -64,19 +84,6 @@ class ValveSafety:
             raise ParameterError(f"bad valve safety settings: {self}")
 
 
-@dataclass
-class Counters:
-    """Counted events, by name; every rejection has a reason and a count, never a crash."""
-
-    counts: dict[str, int] = field(default_factory=dict)
-
-    def add(self, name: str, n: int = 1) -> None:
-        self.counts[name] = self.counts.get(name, 0) + n
-
-    def get(self, name: str) -> int:
-        return self.counts.get(name, 0)
-
-
 class PlantEmulator:
     """Physics + sensor + valves of the rig, stepped one sample at a time."""
 
@@ -98,11 +105,15 @@ class PlantEmulator:
         self.period_s = scenario.period_s
         self.n = scenario.samples
         self.telemetry_every = max(0, telemetry_every)
-        self.x = self.model.initial_state(
-            self.params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+        self.x = np.array(
+            self.model.initial_state(
+                self.params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+            ),
+            dtype=np.float64,
         )
-        self.kinetic0 = 0.5 * self.params.mass_kg * self.x[1] ** 2
-        self.energy = [0.0] * N_POWER
+        self.kinetic0 = 0.5 * self.params.mass_kg * float(self.x[1]) ** 2
+        self.energy = np.zeros(N_POWER)
+        self._pp = params_array(self.params)
         self.k = 0
         self.safe_output = (0.0, self.params.u2_min_v)  # spool centred, PRV at minimum
         self.applied: tuple[float, float] = self.safe_output  # what the valves do now (u1, u2)
@@ -120,16 +131,13 @@ class PlantEmulator:
         self._assembler = GroupAssembler(codec, "command")
         self._first_command_message = codec.messages("command")[0].name
         self._parts: dict[int, list[Frame]] = {}  # frames of a command being assembled
-        self._lagged: dict[float, PlantParams] = {}
+        self._lagged: dict[float, np.ndarray] = {}
         self.actuated: list[tuple[int, int, bytes]] = []  # (k, id, data) of frames acted upon
         # sub-stepping of the current interval: commands switch at sub-step boundaries
         self.n_sub = scenario.integrator.substeps(self.period_s)
         self.h = self.period_s / self.n_sub
-        self.j = 0  # sub-steps of the current interval already integrated
-        self._u = self.applied  # command in force for the next sub-step
+        self._u = self.applied  # command in force at the start of the current interval
         self._pending: list[tuple[int, tuple[float, float]]] = []  # (boundary, u) not yet in force
-        self._interval_ns = 0
-        self._x_start = self.x
         self.recorder = PlantRecorder(self.n, self.model, self.params, config or ControllerConfig())
         self.answered = np.zeros(self.n, dtype=bool)  # a command answering k arrived in time
         self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
@@ -137,6 +145,7 @@ class PlantEmulator:
         self.deadline_ns = np.zeros(self.n, dtype=np.int64)
         self.compute_ns = np.zeros(self.n, dtype=np.int64)
         self.switch_s = np.full(self.n, np.nan)
+        self.slips: Any = None  # the realtime loop's Slips, once it ran
 
     # ----------------------------------------------------------------- frames out
     @property
@@ -146,7 +155,7 @@ class PlantEmulator:
     def sensor_frames(self) -> list[Frame]:
         """The position frame(s) of sample k: the true position, through the DBC's resolution
         (and through the sensor's injected faults, if any)."""
-        y = self.x[0]
+        y = float(self.x[0])
         if self.faults is not None:
             reported = self.faults.sensor(self.k * self.period_s, y)
             if reported is None:
@@ -167,19 +176,21 @@ class PlantEmulator:
         if self.telemetry_every == 0 or self.k % self.telemetry_every:
             return []
         u = self.applied
-        p1, p2, ps = self.model.pressures(self.x, u, self.params)
-        _, w = self.model.rhs(self.k * self.period_s, self.x, u, self.params)
+        x = tuple(float(v) for v in self.x)
+        p1, p2, ps = self.model.pressures(x, u, self.params)
+        _, w = self.model.rhs(self.k * self.period_s, x, u, self.params)
         values = {
             "p1_pa": p1,
             "p2_pa": p2,
             "ps_pa": ps,
             "valve_state": int(self.valve_state),
-            "velocity_mps": self.x[1],
+            "velocity_mps": float(self.x[1]),
             "supply_flow_m3ps": w[POWER_INDEX["supply_flow"]],
             "power_drawn_w": w[POWER_INDEX["drawn"]],
-            "energy_drawn_j": self.energy[POWER_INDEX["drawn"]],
-            "energy_throttle_j": self.energy[POWER_INDEX["throttle_in"]]
-            + self.energy[POWER_INDEX["throttle_out"]],
+            "energy_drawn_j": float(self.energy[POWER_INDEX["drawn"]]),
+            "energy_throttle_j": float(
+                self.energy[POWER_INDEX["throttle_in"]] + self.energy[POWER_INDEX["throttle_out"]]
+            ),
             "rejected_frames": min(self.rejected(), 65535),
             "missed_samples": min(self.counters.get("missed_samples"), 65535),
             "watchdog_trips": min(self.counters.get("watchdog_trips"), 65535),
@@ -187,8 +198,8 @@ class PlantEmulator:
         frames = []
         for m in self.codec.messages("telemetry"):
             part = {k: v for k, v in values.items() if k in m.fields}
-            try:
-                frames += self.codec.encode("telemetry", part)
+            try:  # each message once, with its own fields (a shared field is in several)
+                frames.append(self.codec.encode_message(m.name, part))
             except EncodeError:
                 self.counters.add("telemetry_out_of_range")  # monitoring only: skip the frame
         return frames
@@ -274,9 +285,9 @@ class PlantEmulator:
         for f in frames:
             self.actuated.append((self.k, f.arbitration_id, f.data))
         # in force from the first sub-step boundary at or after its arrival (never in the past)
-        boundary = max(self.j, min(self.n_sub, math.ceil(max(t_rel_s, 0.0) / self.h - 1e-9)))
+        boundary = min(self.n_sub, math.ceil(max(t_rel_s, 0.0) / self.h - 1e-9))
         self._pending.append((boundary, u))
-        if age == 0 and self.k < self.n:
+        if age == 0 and self.k < self.n and t_rel_s <= self.period_s:
             self.answered[self.k] = True
             self.switch_s[self.k] = boundary * self.h
 
@@ -331,50 +342,64 @@ class PlantEmulator:
         return self.k < self.n and bool(self.answered[self.k])
 
     # ----------------------------------------------------------------- physics
-    def substep(self) -> None:
-        """Integrate the next sub-step of the current interval with the command in force."""
-        start = time.perf_counter_ns()
-        j = self.j
-        if self._pending:
-            due = [p for p in self._pending if p[0] <= j]
-            if due:
-                self._u = due[-1][1]
-                self._pending = [p for p in self._pending if p[0] > j]
-        if j == 0:
-            self._x_start = self.x
-        t = self.k * self.period_s + j * self.h
-        u, params = self._u, self.params
-        if self.faults is not None:
-            u = (self.faults.spool(t, u[0]), u[1])
-            tau = self.faults.prv_time_constant(t, params.prv_time_constant_s)
-            if tau != params.prv_time_constant_s:
-                params = self._lagged_params(tau)
-        self.x, dw = rk4_step(self.model, t, self.x, u, params, self.h)
-        self.energy[:] = [a + b for a, b in zip(self.energy, dw, strict=True)]
-        self.j = j + 1
-        self._interval_ns += time.perf_counter_ns() - start
+    def _integrate(self, j0: int, j1: int, u: tuple[float, float]) -> None:
+        """Sub-steps j0..j1-1 of the current interval with the command u (compiled)."""
+        if j1 <= j0:
+            return
+        t0 = self.k * self.period_s
+        if self.faults is None:
+            plant_kernels.advance_substeps(
+                self.model.model_id, t0, j0, j1, self.x, u[0], u[1], self._pp, self.h, self.energy
+            )
+            return
+        for j in range(j0, j1):  # injected spool and PRV faults: the rare path, per sub-step
+            t = t0 + j * self.h
+            u1 = self.faults.spool(t, u[0])
+            tau = self.faults.prv_time_constant(t, self.params.prv_time_constant_s)
+            pp = self._pp if tau == self.params.prv_time_constant_s else self._lagged_params(tau)
+            plant_kernels.advance_substeps(
+                self.model.model_id, t0, j, j + 1, self.x, u1, u[1], pp, self.h, self.energy
+            )
 
-    def _lagged_params(self, tau: float) -> PlantParams:
+    def _lagged_params(self, tau: float) -> np.ndarray:
         cached = self._lagged.get(tau)
         if cached is None:
-            cached = self._lagged[tau] = dataclasses.replace(self.params, prv_time_constant_s=tau)
+            cached = params_array(dataclasses.replace(self.params, prv_time_constant_s=tau))
+            self._lagged[tau] = cached
         return cached
 
     def finish_interval(self) -> None:
-        """Integrate what is left of [t_k, t_k+1), record sample k, move to k + 1."""
+        """Integrate [t_k, t_k+1) with the commands received for it, record sample k, move on.
+
+        Each command is in force from its sub-step boundary (the first at or after its arrival);
+        one compiled call per segment. Commands that arrived too late for this interval take
+        effect at the start of the next one."""
+        start = time.perf_counter_ns()
         k = self.k
         if not self.answered[k]:
             self.counters.add("missed_samples")
-        x_start = self.x if self.j == 0 else self._x_start
-        while self.j < self.n_sub:
-            self.substep()
-        self.recorder.record(k, k * self.period_s, x_start, self._u)
-        # commands that arrived too late for this interval take effect at the start of the next
-        self._pending = [(0, u) for (_, u) in self._pending]
-        self.applied = self._u
-        self.compute_ns[k] = self._interval_ns
-        self._interval_ns = 0
-        self.j = 0
+        rec = self.recorder
+        rec.t[k] = k * self.period_s
+        rec.states[k] = self.x
+        j = 0
+        u = self._u
+        if self._pending:
+            self._pending.sort(key=lambda p: p[0])
+            late = []
+            for boundary, new in self._pending:
+                if boundary >= self.n_sub:
+                    late.append((0, new))
+                    continue
+                self._integrate(j, boundary, u)
+                j = max(j, boundary)
+                u = new
+            self._pending = late
+        self._integrate(j, self.n_sub, u)
+        self._u = u
+        rec.u[k, 0] = u[0]
+        rec.u[k, 1] = u[1]
+        self.applied = u
+        self.compute_ns[k] = time.perf_counter_ns() - start
         self.k += 1
         self._watchdog()
 
@@ -397,8 +422,8 @@ class PlantEmulator:
         e = self.energy
         return {
             "samples": n,
-            "energy_j": {name: e[i] for name, i in POWER_INDEX.items()},
-            "kinetic_change_j": 0.5 * self.params.mass_kg * self.x[1] ** 2 - self.kinetic0,
+            "energy_j": {name: float(e[i]) for name, i in POWER_INDEX.items()},
+            "kinetic_change_j": 0.5 * self.params.mass_kg * float(self.x[1]) ** 2 - self.kinetic0,
             "counters": dict(self.counters.counts),
             "missed_samples": int(np.count_nonzero(~self.answered[:n])),
             "e2e": dict(self.supervisor.counts),
@@ -414,7 +439,7 @@ class PlantEmulator:
 
     def arrays(self) -> dict[str, np.ndarray]:
         n = self.k
-        out = {k: v[:n] for k, v in self.recorder.cols.items()}
+        out: dict[str, np.ndarray] = dict(self.recorder.columns(n))
         out["sensor_tx_ns"] = self.sensor_tx_ns[:n]
         out["deadline_ns"] = self.deadline_ns[:n]
         out["cmd_rx_ns"] = self.cmd_rx_ns[:n]
@@ -432,7 +457,8 @@ class PlantEmulator:
 
 
 Sender = Callable[[Frame], None]
-Receiver = Callable[[float], "Frame | None"]
+#: A receive with a timeout (s): a frame and its arrival time (monotonic ns), or None.
+Receiver = Callable[[float], "tuple[Frame, int] | None"]
 
 
 @dataclass
@@ -441,7 +467,16 @@ class PlantRunSettings:
     lockstep_timeout_s: float = 2.0  # give up on a silent controller after this long
     lockstep_retries: int = 3  # resend the sensor frame this often before giving up
     start_delay_s: float = 0.2  # realtime: first deadline this long after start
-    catch_up: str = "skip"  # after an overrun: "skip" missed samples (sensor grid) or "burst"
+    # realtime, when the emulator itself falls behind: "slip" its grid (default), or keep the
+    # strict wall clock and "skip" the missed samples (a sensor's fixed grid) or "burst" them
+    catch_up: str = "slip"
+    slip_threshold_s: float = 0.0  # lateness that counts as the emulator's own (0: period/4)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ParameterError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.catch_up not in POLICIES:
+            raise ParameterError(f"catch_up must be one of {POLICIES}, got {self.catch_up!r}")
 
 
 def run_plant(
@@ -452,70 +487,108 @@ def run_plant(
     clock: Clock | None = None,
     on_sample: Callable[[int], None] | None = None,
     on_start: Callable[[int], None] | None = None,
-) -> None:
-    """The emulator's loop: read -> step -> write, until the scenario's samples are done.
+    stop: Callable[[], bool] = lambda: False,
+    after_sample: Callable[[], None] | None = None,
+) -> Schedule | None:
+    """The emulator's loop: read -> step -> write, until the scenario's samples are done or
+    ``stop()`` says so (checked once per sample).
 
-    ``on_start`` learns the time of sample 0 (monotonic ns) before the loop begins."""
+    ``on_start`` learns the time of sample 0 (monotonic ns) before the loop begins;
+    ``after_sample`` runs once per sample after the physics, in the idle time before the next
+    deadline (bookkeeping: bus statistics, the log). Returns the realtime schedule (slips,
+    overruns), None in lockstep."""
     clock = clock or MonotonicClock()
     period_ns = round(emu.period_s * NS)
     lock = settings.mode == "lockstep"
-    if settings.mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}")
-    if settings.catch_up not in ("skip", "burst"):
-        raise ValueError("catch_up must be 'skip' or 'burst'")
     start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
     if on_start is not None:
         on_start(start)
-    sched = Schedule(clock, period_ns, start, policy=settings.catch_up) if not lock else None
-    while not emu.finished:
-        if sched is not None:
-            k, _ = sched.wait_next()  # absolute deadline; an overrun may skip samples
+    if lock:
+        while not emu.finished and not stop():
+            k = emu.k
+            frames = emu.sensor_frames()
+            t_tx = clock.now_ns()
+            emu.deadline_ns[k] = t_tx
+            emu.sensor_tx_ns[k] = t_tx
+            for f in frames:
+                send(f)
+            for f in emu.telemetry_frames():
+                send(f)
+            _wait_lockstep(emu, frames, send, recv, clock, t_tx, settings, stop)
+            if not emu.has_answer():
+                break  # told to stop while waiting
+            emu.advance(lockstep=True)
+            if after_sample is not None:
+                after_sample()
+            if on_sample is not None:
+                on_sample(k)
+        return None
+    sched = Schedule(
+        clock,
+        period_ns,
+        start,
+        policy=settings.catch_up,
+        slip_threshold_ns=round(settings.slip_threshold_s * NS),
+    )
+    frames = emu.sensor_frames()
+    while not emu.finished and not stop():
+        # 1. wait for the deadline, taking what arrives meanwhile (for the coming interval)
+        _receive_until(emu, recv, clock, sched.deadline_ns(sched.index), None)
+        k, deadline = sched.arrive(clock.now_ns())
+        if k > emu.k:  # skip policy: whole periods lost; physics integrates through them
             while emu.k < k and not emu.finished:
                 emu.deadline_ns[emu.k] = sched.deadline_ns(emu.k)
                 emu.skip_sample()
             if emu.finished:
                 break
-            deadline = sched.deadline_ns(k)
-        else:
-            k = emu.k
-            deadline = clock.now_ns()
+            frames = emu.sensor_frames()
+        # 2. the sensor frame of sample k, then telemetry
         emu.deadline_ns[k] = deadline
         t_tx = clock.now_ns()
-        emu.sensor_tx_ns[k] = t_tx
-        frames = emu.sensor_frames()
         for f in frames:
             send(f)
+        emu.sensor_tx_ns[k] = t_tx
         for f in emu.telemetry_frames():
             send(f)
-        if lock:
-            _wait_lockstep(emu, frames, send, recv, clock, deadline, settings)
-            emu.advance(lockstep=True)
-        else:
-            # Integrate in real time, one sub-step per sub-step of wall time, polling the bus in
-            # between, so a command takes effect at the sub-step boundary after it arrived. Once
-            # the answer is in, the rest of the interval is integrated at full speed.
-            h_ns = emu.h * NS
-            while emu.j < emu.n_sub:
-                if not emu.has_answer():
-                    boundary = deadline + round((emu.j + 1) * h_ns)
-                    while not emu.has_answer():
-                        now = clock.now_ns()
-                        if now >= boundary:
-                            break
-                        got = recv((boundary - now) / NS)
-                        if got is not None:
-                            t_rx = clock.now_ns()
-                            emu.on_frame(got, (t_rx - deadline) / NS)
-                            if emu.has_answer():
-                                emu.cmd_rx_ns[k] = t_rx
-                emu.substep()
-            emu.finish_interval()
-            while (got := recv(0.0)) is not None:  # late frames: in force from the next interval
-                emu.on_frame(got, 0.0)
+        # 3. its answer, until the next deadline
+        end = deadline + period_ns
+        _receive_until(emu, recv, clock, end, deadline)
+        if not emu.has_answer() and clock.now_ns() > end + sched.slip_threshold_ns:
+            # the emulator woke late: an answer may be waiting that arrived in time
+            while not emu.has_answer() and (got := recv(0.0)) is not None:
+                _take(emu, got, deadline)
+        # 4. the physics of [t_k, t_k+1), then the next sensor frame
+        emu.finish_interval()
+        frames = emu.sensor_frames() if not emu.finished else []
+        if after_sample is not None:
+            after_sample()
         if on_sample is not None:
             on_sample(k)
-    if sched is not None:
-        emu.counters.counts["overruns"] = sched.overruns
+    emu.counters.counts["overruns"] = sched.overruns
+    emu.slips = sched.slips
+    return sched
+
+
+def _take(emu: PlantEmulator, got: tuple[Frame, int], deadline_ns: int | None) -> None:
+    """One received frame into the emulator, at its arrival time relative to the interval."""
+    frame, t_rx = got
+    k = emu.k
+    emu.on_frame(frame, 0.0 if deadline_ns is None else (t_rx - deadline_ns) / NS)
+    if deadline_ns is not None and emu.has_answer() and emu.cmd_rx_ns[k] == 0:
+        emu.cmd_rx_ns[k] = t_rx
+
+
+def _receive_until(
+    emu: PlantEmulator, recv: Receiver, clock: Clock, end_ns: int, deadline_ns: int | None
+) -> None:
+    """Blocking receives until ``end_ns`` (or, with ``deadline_ns``, until the answer is in)."""
+    while deadline_ns is None or not emu.has_answer():
+        now = clock.now_ns()
+        if now >= end_ns:
+            return
+        got = recv((end_ns - now) / NS)
+        if got is not None:
+            _take(emu, got, deadline_ns)
 
 
 def _wait_lockstep(
@@ -526,11 +599,12 @@ def _wait_lockstep(
     clock: Clock,
     t_sent_ns: int,
     settings: PlantRunSettings,
+    stop: Callable[[], bool] = lambda: False,
 ) -> None:
     k = emu.k
     tries = 0
     give_up = t_sent_ns + round(settings.lockstep_timeout_s * NS)
-    while not emu.has_answer():
+    while not emu.has_answer() and not stop():
         now = clock.now_ns()
         if now >= give_up:
             tries += 1
@@ -547,7 +621,7 @@ def _wait_lockstep(
             continue
         got = recv(min(0.05, (give_up - now) / NS))
         if got is not None:
-            t_rx = clock.now_ns()
-            emu.on_frame(got, 0.0)
+            frame, t_rx = got
+            emu.on_frame(frame, 0.0)
             if emu.has_answer():
                 emu.cmd_rx_ns[k] = t_rx

@@ -21,6 +21,7 @@ from plant_emulator.errors import ParameterError
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+PR_SET_TIMERSLACK = 29
 
 
 @dataclass(frozen=True)
@@ -31,10 +32,15 @@ class RealtimeOptions:
     cpus: tuple[int, ...] = ()  # CPU affinity; empty: leave it alone
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE): no page faults in the loop
     gc_mode: str = "freeze"  # "freeze": gc.freeze() + disable in the loop; "disable"; "default"
+    # Linux timer slack (prctl PR_SET_TIMERSLACK): a blocking receive's timeout may fire this
+    # late (50 us by default for normal processes); 0: leave it
+    timer_slack_ns: int = 1000
 
     def __post_init__(self) -> None:
         if not 0 <= self.fifo_priority <= 99:
             raise ParameterError(f"SCHED_FIFO priority must be 0..99, got {self.fifo_priority}")
+        if self.timer_slack_ns < 0:
+            raise ParameterError(f"timer slack must be >= 0 ns, got {self.timer_slack_ns}")
         if self.gc_mode not in ("freeze", "disable", "default"):
             raise ParameterError(
                 f"gc mode must be freeze, disable or default, got {self.gc_mode!r}"
@@ -42,6 +48,7 @@ class RealtimeOptions:
 
     def as_args(self) -> list[str]:
         args = ["--rt-priority", str(self.fifo_priority), "--gc", self.gc_mode]
+        args += ["--timer-slack-us", f"{self.timer_slack_ns / 1000:g}"]
         if self.cpus:
             args += ["--cpus", ",".join(map(str, self.cpus))]
         if self.lock_memory:
@@ -88,6 +95,15 @@ def apply_realtime(opts: RealtimeOptions) -> RealtimeReport:
             rep.granted["mlockall"] = True
         except (OSError, AttributeError, TypeError) as exc:
             rep.refused["mlockall"] = f"{exc} (needs CAP_IPC_LOCK or a memlock limit)"
+    if opts.timer_slack_ns:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+            if libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(opts.timer_slack_ns), 0, 0, 0) != 0:
+                err = ctypes.get_errno()
+                raise OSError(err, os.strerror(err))
+            rep.granted["timer_slack_ns"] = opts.timer_slack_ns
+        except (OSError, AttributeError, TypeError) as exc:
+            rep.refused["timer_slack_ns"] = str(exc)
     if opts.gc_mode == "freeze":
         gc.collect()
         gc.freeze()
@@ -153,6 +169,13 @@ def add_rt_options(p: Any, pin: tuple[str, ...] = ("--cpus",)) -> Any:
         g.add_argument(option, default=None, help=f"pin {who} to these CPUs, e.g. 1 or 2,3")
     g.add_argument("--mlock", action="store_true", help="mlockall: no page faults in the loop")
     g.add_argument(
+        "--timer-slack-us",
+        type=float,
+        default=1.0,
+        help="Linux timer slack of the loop: how late a blocking receive's timeout may fire "
+        "(default 1 us; the kernel's default for a normal process is 50 us; 0: leave it)",
+    )
+    g.add_argument(
         "--gc",
         choices=("freeze", "disable", "default"),
         default="freeze",
@@ -167,4 +190,5 @@ def options_from_args(args: Any) -> RealtimeOptions:
         cpus=parse_cpus(args.cpus),
         lock_memory=args.mlock,
         gc_mode=args.gc,
+        timer_slack_ns=round(getattr(args, "timer_slack_us", 1.0) * 1000),
     )

@@ -46,6 +46,8 @@ from hil.plant_node import MODES, PlantEmulator, PlantRunSettings, run_plant
 from hil.rt import add_rt_options, apply_realtime, machine_info, options_from_args, release_realtime
 from hil.scenario_args import log, scenario_from_args
 from hil.sim import CONTROLLER_SERIES, PLANT_SERIES, Scenario, SimResult, merge_series
+from hil.warmup import warm_up
+from plant_emulator.jit import cache_dir as jit_cache_dir
 
 READY = "HIL-CONTROLLER-READY"
 PLANT_T0 = "HIL-PLANT-T0"  # followed by the monotonic time of sample 0, in ns
@@ -116,6 +118,34 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
+class Interrupted(HilError):
+    """``hil run`` was told to stop (SIGINT or SIGTERM): children are stopped, nothing is left."""
+
+
+def _raise_interrupted(signum: int, _frame: object) -> None:
+    raise Interrupted(f"stopped by {signal.Signals(signum).name}")
+
+
+def _spawn(
+    cmd: list[str], children: list[subprocess.Popen[str]], **kwargs: Any
+) -> subprocess.Popen[str]:
+    """Start a child with SIGINT/SIGTERM held back until it is in ``children``, so that an
+    interrupt can never arrive between fork and bookkeeping and leave a child behind."""
+    blocked = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+    try:  # the child must not inherit the blocked mask
+        proc = subprocess.Popen(
+            cmd,
+            text=True,
+            preexec_fn=lambda: signal.pthread_sigmask(signal.SIG_SETMASK, old),
+            **kwargs,
+        )
+        children.append(proc)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+    return proc
+
+
 class _StopFlag:
     """SIGTERM/SIGINT set a flag; the loops look at it between frames."""
 
@@ -174,16 +204,29 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-log", action="store_true", help="do not record the bus")
     add_fault_options(p)
+    add_catch_up_option(p)
     p.add_argument(
-        "--catch-up",
-        choices=("skip", "burst"),
-        default="skip",
-        help="realtime, after an overrun of a whole period: skip the missed samples "
-        "(a sensor's fixed grid; default) or send them in a burst",
+        "--slip-threshold-s",
+        type=float,
+        default=0.0,
+        help="slip policy: the emulator's own lateness that counts as a stall "
+        "(default 0: a quarter period)",
     )
     add_wire_time_option(p)
     add_rt_options(p)
     add_bus_options(p)
+
+
+def add_catch_up_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--catch-up",
+        choices=("slip", "skip", "burst"),
+        default="slip",
+        help="realtime, when the emulator itself falls behind (it was descheduled): 'slip' its "
+        "wall-clock grid by that lateness, so plant time pauses and nothing is integrated with a "
+        "stale command (default; every slip is counted and reported); or keep the strict wall "
+        "clock and 'skip' the samples missed (a sensor's fixed grid) or send them in a 'burst'",
+    )
 
 
 def add_wire_time_option(p: argparse.ArgumentParser) -> None:
@@ -196,6 +239,7 @@ def add_wire_time_option(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_plant(args: argparse.Namespace) -> int:
+    flag = _StopFlag()  # first: a SIGTERM during start-up still ends in written results
     scenario, config = scenario_from_args(args)
     codec = Codec(load_profile(args.profile))
     out = Path(args.out)
@@ -208,11 +252,13 @@ def cmd_plant(args: argparse.Namespace) -> int:
         f"hil plant: {bus_cfg.describe()}, profile {args.profile}, {args.mode}, "
         f"{scenario.rate_hz:g} Hz, {scenario.duration_s:g} s"
     )
+    log_path = None if args.no_log else (Path(args.log) if args.log else out / "bus.log")
     port = BusPort(
         open_bus(bus_cfg),
         record=not args.no_log,
         channel_name=bus_cfg.channel or "can0",
         wire_bitrate=bus_cfg.bitrate if args.wire_time else None,
+        log_path=log_path,
     )
     plant_rules = [r for r in rules if not r.is_bus]
     emu = PlantEmulator(
@@ -229,7 +275,10 @@ def cmd_plant(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout_s,
         start_delay_s=args.start_delay_s,
         catch_up=args.catch_up,
+        slip_threshold_s=args.slip_threshold_s,
     )
+    warm = warm_up(codec)
+    log(f"hil plant: compiled kernels ready in {warm:.2f} s (numba cache {jit_cache_dir()})")
     rt_opts = options_from_args(args)
     rt = apply_realtime(rt_opts)
     log(f"hil plant: real-time settings: {rt.describe()}")
@@ -247,11 +296,15 @@ def cmd_plant(args: argparse.Namespace) -> int:
         run_plant(
             emu,
             port.send,
-            port.recv,
+            port.recv_stamped,
             settings,
             on_sample=progress,
             on_start=lambda t0: print(f"{PLANT_T0} {t0}", flush=True),
+            stop=lambda: flag.stop,
+            after_sample=port.flush,
         )
+        if flag.stop and not emu.finished:
+            status = "stopped"
     except HilError as exc:
         status = f"error: {exc}"
         log(f"hil plant: {exc}")
@@ -273,16 +326,18 @@ def cmd_plant(args: argparse.Namespace) -> int:
                 "plant_faults": emu.fault_report(),
                 "actuated": [(k, i, d.hex()) for k, i, d in emu.actuated],
                 "first_seen": emu.first_seen,
+                "slips": emu.slips.as_dict() if emu.slips is not None else None,
+                "catch_up": args.catch_up,
+                "compile_s": warm,
             }
         )
-        if not args.no_log:
-            log_path = Path(args.log) if args.log else out / "bus.log"
+        if log_path is not None:
             result["log"] = str(log_path)
-            result["log_frames"] = port.write_log(log_path)
+            result["log_frames"] = port.close_log()
         _write_npz(out / "plant.npz", emu.arrays())
         _write_json(out / "plant.json", result)
         port.close()
-    return 0 if status == "done" else 1
+    return 0 if status in ("done", "stopped") else 1
 
 
 # --------------------------------------------------------------------------- hil controller
@@ -346,6 +401,13 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", default=None, help="directory for controller.json/.npz (default: none)")
     p.add_argument(
+        "--record-samples",
+        type=int,
+        default=None,
+        help="samples kept in the recording ring (default: the whole run with --duration-s, "
+        "else the last 60 s); memory stays constant however long the controller runs",
+    )
+    p.add_argument(
         "--wait-for-go",
         action="store_true",
         help="after start-up, wait for a line on stdin before listening (a spare "
@@ -377,6 +439,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
         samples=samples,
         status_every=args.status_every,
         safety=ControllerSafety(position_timeout_s=args.position_timeout_s),
+        record_samples=args.record_samples,
     )
     out_dir = Path(args.out) if args.out else None
     rules = [r for r in parse_faults(args.faults) if r.node == "controller"]
@@ -395,6 +458,8 @@ def cmd_controller(args: argparse.Namespace) -> int:
     log(
         f"hil controller: {args.controller.upper()} on {bus_cfg.describe()}, profile {args.profile}"
     )
+    warm = warm_up(codec, ctrl)
+    log(f"hil controller: compiled kernels ready in {warm:.2f} s (numba cache {jit_cache_dir()})")
     rt_opts = options_from_args(args)
     rt = apply_realtime(rt_opts)
     log(f"hil controller: real-time settings: {rt.describe()}")
@@ -413,6 +478,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             port.recv,
             ControllerRunSettings(idle_timeout_s=args.idle_timeout_s),
             stop=lambda: flag.stop,
+            idle=port.flush,
         )
     except HilError as exc:
         log(f"hil controller: {exc}")
@@ -430,6 +496,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
                     "controller": args.controller,
                     "realtime": rt.as_dict(),
                     "first_seen": node.first_seen,
+                    "compile_s": warm,
                 }
             )
             _write_npz(out / "controller.npz", node.arrays())
@@ -517,6 +584,7 @@ def run_inprocess(
     plant_port = BusPort(can.Bus(interface=interface, channel=channel))
     ids = {m.frame_id for m in ctrl_codec.messages("position")}
     ctrl_port = BusPort(can.Bus(interface=interface, channel=channel, can_filters=id_filters(ids)))
+    warm_up(plant_codec, ctrl)
     errors: list[BaseException] = []
 
     def serve() -> None:
@@ -526,6 +594,7 @@ def run_inprocess(
                 ctrl_port.send,
                 ctrl_port.recv,
                 ControllerRunSettings(idle_timeout_s=5.0, startup_timeout_s=10.0),
+                idle=ctrl_port.flush,
             )
         except BaseException as exc:  # surfaced to the caller below
             errors.append(exc)
@@ -536,8 +605,9 @@ def run_inprocess(
         run_plant(
             emu,
             plant_port.send,
-            plant_port.recv,
+            plant_port.recv_stamped,
             PlantRunSettings(mode=mode, lockstep_timeout_s=2.0, start_delay_s=0.05),
+            after_sample=plant_port.flush,
         )
         thread.join(10.0)
     finally:
@@ -592,6 +662,8 @@ def run_one(
         str(args.rt_priority),
         "--gc",
         args.gc,
+        "--timer-slack-us",
+        f"{getattr(args, 'timer_slack_us', 1.0):g}",
         *bus_cfg.as_args(),
     ]
     if args.no_load_estimate:
@@ -635,6 +707,8 @@ def run_one(
         str(args.max_step_s),
         "--initial-supply-bar",
         str(args.initial_supply_bar),
+        "--catch-up",
+        getattr(args, "catch_up", "slip"),
         "--log",
         str(sub / f"bus.{args.log_format}"),
         *common,
@@ -647,24 +721,21 @@ def run_one(
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     ctrl = plant = None
     spare: subprocess.Popen[str] | None = None
+    children: list[subprocess.Popen[str]] = []
     kill_ctrl = getattr(args, "kill_controller_at", None)
     restart_ctrl = getattr(args, "restart_controller_at", None)
     kill_plant = getattr(args, "kill_plant_at", None)
     try:
-        ctrl = subprocess.Popen(ctrl_cmd, stdout=subprocess.PIPE, text=True, env=env)
+        ctrl = _spawn(ctrl_cmd, children, stdout=subprocess.PIPE, env=env)
         _wait_ready(ctrl, timeout_s=180.0)
         if restart_ctrl is not None:  # started now, so that it is ready when it is needed
             spare_cmd = [*ctrl_cmd, "--wait-for-go"]
             spare_cmd[spare_cmd.index("--out") + 1] = str(sub / "restarted")
-            spare = subprocess.Popen(
-                spare_cmd,
-                stdout=subprocess.PIPE,
-                stdin=subprocess.PIPE,
-                text=True,
-                env=env,
+            spare = _spawn(
+                spare_cmd, children, stdout=subprocess.PIPE, stdin=subprocess.PIPE, env=env
             )
             _wait_ready(spare, timeout_s=180.0)
-        plant = subprocess.Popen(plant_cmd, env=env, stdout=subprocess.PIPE, text=True)
+        plant = _spawn(plant_cmd, children, env=env, stdout=subprocess.PIPE)
         t_start = _wait_t0(plant, timeout_s=180.0)
         # lockstep is as slow as the machine: inside a software-emulated VM 0.5 s took a minute
         slack = (
@@ -706,9 +777,8 @@ def run_one(
         if rc != 0 and kill_plant is None:
             raise HilError(f"the emulator failed (exit {rc}); see its messages above")
     finally:
-        _terminate(plant)
-        _terminate(ctrl)
-        _terminate(spare)
+        for proc in (plant, *children):  # the emulator first: it writes its results on SIGTERM
+            _terminate(proc)
     return sub
 
 
@@ -748,6 +818,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     names = parse_controllers(args.controllers)
     out = prepare_out(args.out)
     bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupted)  # SIGINT raises KeyboardInterrupt
     log(
         f"hil run: {', '.join(n.upper() for n in names)}, {args.mode}, {scenario.rate_hz:g} Hz, "
         f"{scenario.duration_s:g} s, profile {args.profile}; bus: {bus_cfg.describe()}"
@@ -762,7 +834,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         results.append(result)
         extras["controllers"][result.controller] = {
             "bus": bus_section(bus_cfg, pres, cres, scenario),
-            "timing": timing_section(plant, ctrl, pres, scenario),
+            "timing": timing_section(plant, ctrl, pres, scenario, cres),
             "plant_counters": pres.get("counters", {}),
             "controller_counters": cres.get("counters", {}),
             "dir": str(sub),
@@ -846,6 +918,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--kill-plant-at", type=float, default=None, help="SIGKILL the emulator at this time"
     )
+    add_catch_up_option(p)
     add_rt_options(p, pin=("--plant-cpus", "--controller-cpus"))  # applied in both processes
     add_bus_options(p)
 

@@ -147,6 +147,37 @@ def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+class ProgressBar:
+    """Progress of one long job on stderr: a bar redrawn in place on a terminal; on a pipe or a
+    log file plain lines (a few milestones), never carriage-return frames."""
+
+    def __init__(self, prefix: str, tty: bool | None = None, milestones: int = 4) -> None:
+        self.prefix = prefix
+        self.tty = sys.stderr.isatty() if tty is None else tty
+        self._next = 1.0 / milestones
+        self._step = 1.0 / milestones
+
+    def update(self, frac: float) -> None:
+        if self.tty:
+            filled = int(frac * 20)
+            print(
+                f"\r{self.prefix} [{'#' * filled:<20}] {frac * 100:5.1f} %",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+        elif frac >= self._next - 1e-9 and frac < 1.0:
+            log(f"{self.prefix} {frac * 100:3.0f} %")
+            while self._next <= frac + 1e-9:
+                self._next += self._step
+
+    def done(self, what: str) -> None:
+        if self.tty:
+            print(f"\r{self.prefix} {what}" + " " * 12, file=sys.stderr, flush=True)
+        else:
+            log(f"{self.prefix} {what}")
+
+
 Job = tuple[str, Scenario, ControllerConfig, dict[str, Any]]
 
 
@@ -164,27 +195,13 @@ def run_many(
     results: list[SimResult | None] = [None] * len(jobs)
     t0 = time.perf_counter()
     total = len(jobs)
+    tty = sys.stderr.isatty()
     if workers <= 1 or total == 1:
         for i, job in enumerate(jobs):
             start = time.perf_counter()
-
-            def bar(frac: float, _i: int = i) -> None:
-                filled = int(frac * 20)
-                print(
-                    f"\r  [{_i + 1}/{total}] {label(jobs[_i]):<28} [{'#' * filled:<20}] "
-                    f"{frac * 100:5.1f} %",
-                    end="",
-                    file=sys.stderr,
-                    flush=True,
-                )
-
-            results[i] = simulate(job[0], job[1], job[2], progress=bar, **job[3])
-            print(
-                f"\r  [{i + 1}/{total}] {label(job):<28} done in {time.perf_counter() - start:6.1f} s"
-                + " " * 12,
-                file=sys.stderr,
-                flush=True,
-            )
+            bar = ProgressBar(f"  [{i + 1}/{total}] {label(job):<28}", tty=tty)
+            results[i] = simulate(job[0], job[1], job[2], progress=bar.update, **job[3])
+            bar.done(f"done in {time.perf_counter() - start:6.2f} s")
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(_simulate_job, job): i for i, job in enumerate(jobs)}

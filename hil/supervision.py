@@ -23,6 +23,19 @@ from plant_emulator.errors import ParameterError
 USABLE = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL)
 
 
+@dataclass
+class Counters:
+    """Counted events, by name; every rejection has a reason and a count, never a crash."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, name: str, n: int = 1) -> None:
+        self.counts[name] = self.counts.get(name, 0) + n
+
+    def get(self, name: str) -> int:
+        return self.counts.get(name, 0)
+
+
 @dataclass(frozen=True)
 class TrustPolicy:
     """When a stream is trusted (again)."""

@@ -25,18 +25,27 @@ E2E_KEYS = (
 
 
 def stats_us(values_ns: np.ndarray) -> dict[str, float | None]:
-    """p50/p90/p99/p99.9/max (and mean, count) in microseconds."""
+    """min/p50/p90/p99/p99.9/max, mean and count, in microseconds, of the finite values.
+
+    Callers mask what is not a measurement (a sample without an answer has no round trip) with
+    NaN before calling: a 0 stamp must never enter a difference."""
     v = np.asarray(values_ns, dtype=float)
     v = v[np.isfinite(v)]
     if v.size == 0:
-        return {**dict.fromkeys(PERCENTILES), "max": None, "mean": None, "count": 0}
-    out: dict[str, float | None] = {
-        k: float(np.percentile(v, q)) / 1e3 for k, q in PERCENTILES.items()
-    }
+        return {"min": None, **dict.fromkeys(PERCENTILES), "max": None, "mean": None, "count": 0}
+    out: dict[str, float | None] = {"min": float(np.min(v)) / 1e3}
+    out.update({k: float(np.percentile(v, q)) / 1e3 for k, q in PERCENTILES.items()})
     out["max"] = float(np.max(v)) / 1e3
     out["mean"] = float(np.mean(v)) / 1e3
     out["count"] = int(v.size)
     return out
+
+
+def _stamps(values: np.ndarray) -> np.ndarray:
+    """Time stamps as floats with 0 (never happened) as NaN."""
+    v = np.asarray(values, dtype=float).copy()
+    v[v == 0] = np.nan
+    return v
 
 
 def timing_section(
@@ -44,6 +53,7 @@ def timing_section(
     ctrl: dict[str, np.ndarray],
     pres: dict[str, Any],
     scenario: Scenario,
+    cres: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Per-cycle timing from both records, aligned by sample.
 
@@ -54,19 +64,27 @@ def timing_section(
     """
     n = len(plant["t_s"])
     period_ns = 1e9 / scenario.rate_hz
-    tx = plant["sensor_tx_ns"].astype(float)
-    tx[tx == 0] = np.nan  # skipped samples were never sent
-    rx = plant["cmd_rx_ns"].astype(float)
+    tx = _stamps(plant["sensor_tx_ns"])  # skipped samples were never sent
     answered = plant["answered"].astype(bool)
-    round_trip = np.where(answered & (rx > 0), rx - tx, np.nan)
+    rx = np.where(answered, _stamps(plant["cmd_rx_ns"]), np.nan)  # only answers in time
     k = ctrl["k"].astype(int)
     ok = (k >= 0) & (k < n)
     ctrl_rx = np.full(n, np.nan)
     ctrl_tx = np.full(n, np.nan)
-    ctrl_rx[k[ok]] = ctrl["rx_ns"][ok]
-    ctrl_tx[k[ok]] = np.where(ctrl["tx_ns"][ok] > 0, ctrl["tx_ns"][ok], np.nan)
-    deadline = plant["deadline_ns"].astype(float) if "deadline_ns" in plant else np.full(n, np.nan)
+    ctrl_rx[k[ok]] = _stamps(ctrl["rx_ns"][ok])
+    ctrl_tx[k[ok]] = _stamps(ctrl["tx_ns"][ok])
+    deadline = _stamps(plant["deadline_ns"]) if "deadline_ns" in plant else np.full(n, np.nan)
     counters = pres.get("counters", {})
+    compute = np.asarray(ctrl["controller_compute_ns"], dtype=float)
+    handling = (
+        np.asarray(ctrl["handling_ns"], dtype=float)
+        if "handling_ns" in ctrl
+        else np.full(1, np.nan)
+    )
+    slips = pres.get("slips") or {"count": 0, "total_ms": 0.0, "max_ms": 0.0}
+    sent = np.flatnonzero(np.isfinite(tx))
+    wall_ns = tx[sent[-1]] - tx[sent[0]] if sent.size > 1 else np.nan
+    plant_ns = (sent[-1] - sent[0]) * period_ns if sent.size > 1 else np.nan
     return {
         "samples": n,
         "rate_hz": scenario.rate_hz,
@@ -74,13 +92,23 @@ def timing_section(
         "late_commands": int(counters.get("late_commands", 0)),
         "skipped_samples": int(counters.get("skipped_samples", 0)),
         "overruns": int(counters.get("overruns", 0)),
+        "slips": slips,
+        # plant time over wall time between the first and the last sensor frame (1: no slip)
+        "realtime_factor": float(plant_ns / wall_ns) if np.isfinite(wall_ns) and wall_ns else None,
+        "catch_up": pres.get("catch_up"),
+        "compile_s": {"plant": pres.get("compile_s"), "controller": (cres or {}).get("compile_s")},
         "period_error_us": stats_us(np.abs(np.diff(tx) - period_ns)),
         "lateness_us": stats_us(tx - deadline),
         "latency_us": stats_us(ctrl_tx - tx),
-        "round_trip_us": stats_us(round_trip),
+        "round_trip_us": stats_us(rx - tx),
         "sensor_to_controller_us": stats_us(ctrl_rx - tx),
         "controller_to_plant_us": stats_us(rx - ctrl_tx),
-        "controller_compute_us": stats_us(ctrl["controller_compute_ns"]),
+        # the control law alone (observer, law, supply law, reference), in the running process
+        "controller_compute_us": stats_us(np.where(compute > 0, compute, np.nan)),
+        # frame received -> command handed to the bus, in the controller (decode, checks, step,
+        # encode)
+        "controller_handling_us": stats_us(np.where(handling > 0, handling, np.nan)),
+        # one 1 ms sample of the plant (all its sub-steps, compiled) and its record
         "plant_compute_us": stats_us(plant["plant_compute_ns"]),
     }
 

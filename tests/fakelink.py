@@ -45,12 +45,13 @@ class FakeLink:
             self._seq += 1
             heapq.heappush(self._queue, (now + d, self._seq, c))
 
-    def recv(self, timeout_s: float) -> Frame | None:
+    def recv(self, timeout_s: float) -> tuple[Frame, int] | None:
+        """The next answer within the timeout and its arrival time (the fake clock jumps)."""
         now = self.clock.now_ns()
         limit = now + int(timeout_s * 1e9)
         if self._queue and self._queue[0][0] <= limit:
             due, _, frame = heapq.heappop(self._queue)
             self.clock.t_ns = max(now, due)
-            return frame
+            return frame, due
         self.clock.t_ns = max(now, limit)
         return None

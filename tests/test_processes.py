@@ -6,11 +6,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import can
 import cantools
+import numpy as np
 import pytest
 
 from hil.sim import Scenario, simulate
@@ -189,6 +190,23 @@ def test_same_controller_command_on_canopen_profile(tmp_path: Path) -> None:
     assert s["controllers"]["OFDESC"]["max_abs_error_mm"] < 0.1
 
 
+def _wait_for_line(proc: subprocess.Popen[str], needle: str, timeout_s: float) -> list[str]:
+    """Read the child's stderr until a line contains ``needle`` (a readiness signal, not a
+    sleep); kills the child and fails if it does not come within ``timeout_s``."""
+    timer = threading.Timer(timeout_s, proc.kill)
+    timer.start()
+    lines = []
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if needle in line:
+                return lines
+    finally:
+        timer.cancel()
+    raise AssertionError(f"no line with {needle!r} within {timeout_s} s:\n{''.join(lines[-20:])}")
+
+
 def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
     out = tmp_path / "intr"
     proc = subprocess.Popen(
@@ -197,12 +215,10 @@ def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
             "run",
             "--mode",
             "lockstep",
-            "--interface",
-            "udp_multicast",
             "--controllers",
             "ofdesc",
             "--duration-s",
-            "30",
+            "600",
             "--out",
             str(out),
             "--no-plots",
@@ -212,12 +228,36 @@ def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
         text=True,
         cwd=ROOT,
     )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(_children_with(str(out))) < 3:
-        time.sleep(0.2)  # waiting for the children to exist, not for simulated time
-    assert len(_children_with(str(out))) >= 3, "hil run did not start both processes"
+    # both children are up and the loop runs once the emulator reports its first second
+    _wait_for_line(proc, " / 600 s", timeout_s=180)
+    assert len(_children_with(str(out))) >= 3
     proc.send_signal(signal.SIGINT)
-    proc.wait(60)
-    assert proc.returncode != 0
-    time.sleep(0.5)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
     assert _children_with(str(out)) == []
+    # the emulator was stopped with SIGTERM and still wrote what it had
+    plant = json.loads((out / "OFDESC" / "plant.json").read_text())
+    assert plant["status"] == "stopped" and plant["samples"] >= 1000
+
+
+def test_emulator_writes_its_results_when_terminated(tmp_path: Path) -> None:
+    """SIGTERM stops the emulator's loop; plant.json and plant.npz are still written."""
+    out = tmp_path / "plant"
+    proc = subprocess.Popen(
+        [*HIL, "plant", "--mode", "realtime", "--duration-s", "600", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    _wait_for_line(proc, " / 600 s", timeout_s=180)  # one second of samples went out
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-2000:]
+    doc = json.loads((out / "plant.json").read_text())
+    assert doc["status"] == "stopped"
+    assert 1000 <= doc["samples"] < 600_000
+    arrays = np.load(out / "plant.npz")
+    assert len(arrays["t_s"]) == doc["samples"]
+    assert (out / "bus.log").stat().st_size > 0

@@ -195,3 +195,70 @@ def test_wire_time_counts_own_frames_on_the_wire() -> None:
     assert port.recv(1.0) == incoming
     expected = (frame_bits(0x300, own.data) + frame_bits(0x110, incoming.data)) * 2000
     assert clock.now_ns() == expected
+
+
+class _StallingRecv:
+    """The emulator's receive, with the emulator itself frozen for ``stall_ns`` once: at its first
+    wait after sample ``at`` was sent, the clock jumps as if the process had been descheduled.
+    Frames keep the time they arrived (the link's stamp), as a kernel receive stamp would."""
+
+    def __init__(self, emu: PlantEmulator, link: FakeLink, at: int, stall_ns: int) -> None:
+        self.emu, self.link, self.at, self.stall_ns = emu, link, at, stall_ns
+        self.done = False
+
+    def __call__(self, timeout_s: float):  # type: ignore[no-untyped-def]
+        if not self.done and self.emu.k == self.at and self.emu.sensor_tx_ns[self.at]:
+            self.done = True
+            self.link.clock.advance_ns(self.stall_ns)
+            return self.link.recv(0.0)
+        return self.link.recv(timeout_s)
+
+
+def _stalled_run(catch_up: str, stall_ns: int, duration_s: float = 0.1):  # type: ignore[no-untyped-def]
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=duration_s)
+    link = FakeLink(clock, sc.period_s, lambda k: 200_000)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    sched = run_plant(
+        emu,
+        link.send,
+        _StallingRecv(emu, link, at=30, stall_ns=stall_ns),
+        PlantRunSettings(mode="realtime", start_delay_s=0.0, catch_up=catch_up),
+        clock=clock,
+    )
+    return emu, link, sched
+
+
+def test_an_emulator_stall_slips_the_grid_and_misses_nothing() -> None:
+    emu, _, sched = _stalled_run("slip", 15_000_000)
+    a = emu.arrays()
+    assert emu.result()["missed_samples"] == 0  # the answer to 30 arrived in time (its stamp)
+    assert emu.counters.get("watchdog_trips") == 0 and emu.valve_state.name == "ACTIVE"
+    assert sched.slips.count == 1
+    assert sched.slips.max_ns == 14_000_000  # woke 14 ms after the deadline of sample 31
+    # the grid moved by the slip: sample 31 went out when the emulator woke, every later one a
+    # period after it; plant time paused (each interval integrated once, with its own answer)
+    tx = a["sensor_tx_ns"]
+    assert tx[31] - tx[30] == 15_000_000
+    assert set(np.diff(tx[31:]).tolist()) == {1_000_000}
+    assert len(a["t_s"]) == 100 and np.all(a["answered"])
+
+
+def test_with_a_strict_wall_clock_the_same_stall_skips_samples_and_trips_the_watchdog() -> None:
+    emu, _, sched = _stalled_run("skip", 15_000_000)
+    assert emu.counters.get("skipped_samples") >= 13  # integrated with the held command
+    assert emu.counters.get("watchdog_trips") == 1  # the old behaviour the slip policy avoids
+    assert sched.slips.count == 0
+
+
+def test_a_late_controller_is_still_missed_and_trips_the_watchdog_under_slip() -> None:
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=0.1)
+    link = FakeLink(clock, sc.period_s, lambda k: 15_000_000 if 40 <= k < 60 else 200_000)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    sched = run_plant(
+        emu, link.send, link.recv, PlantRunSettings(mode="realtime", start_delay_s=0.0), clock=clock
+    )
+    assert sched is not None and sched.slips.count == 0  # the emulator itself was never late
+    assert emu.result()["missed_samples"] >= 10
+    assert emu.counters.get("watchdog_trips") == 1
