@@ -137,10 +137,9 @@ SO_TIMESTAMPNS: int | None = getattr(
 )
 _TIMESPEC = struct.Struct("@ll")
 
-# plain ints: the socket module's MsgFlag members are enum objects, and ``flags & MSG_TRUNC``
-# on one costs ~1.3 us in Python 3.11
+# a plain int: the socket module's MsgFlag members are enum objects, and arithmetic on one
+# costs ~1.3 us in Python 3.11
 MSG_DONTWAIT = int(socket.MSG_DONTWAIT)
-MSG_TRUNC = int(socket.MSG_TRUNC)
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,47}")
 _SOCKET_NAME = re.compile(r"\d+-[0-9a-f]{8}")
@@ -302,8 +301,12 @@ class LocalBus(BusABC):
     :param bitrate: nominal bit rate, reported only (the bus is virtual and not rate limited).
     :param fd: accept and send CAN FD frames (up to 64 bytes); classic CAN otherwise.
     :param socket_dir: directory of the channel directories (default :func:`base_dir`).
-    :param rescan_interval_s: how often ``send`` looks at the directory for new peers.
-    :param can_filters: python-can receive filters (applied in software by ``BusABC``).
+    :param rescan_interval_s: how often ``send`` also looks at the directory's mtime (a safety
+        net behind the join token).
+    :param kernel_timestamps: stamp received frames with the kernel's SO_TIMESTAMPNS instead of
+        the sender's ``time.time()`` (see the module docstring: same instant, more CPU).
+    :param can_filters: python-can receive filters; applied to the header of each datagram
+        before a ``can.Message`` is built (``_apply_filters``), same semantics as ``BusABC``.
     """
 
     def __init__(
@@ -314,6 +317,7 @@ class LocalBus(BusABC):
         fd: bool = False,
         socket_dir: str | os.PathLike[str] | None = None,
         rescan_interval_s: float = 0.1,
+        kernel_timestamps: bool = False,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
@@ -350,7 +354,7 @@ class LocalBus(BusABC):
         sock = self._sock
         self.timestamp_source: str = "sender time.time()"
         self._anc_size: int = 0
-        if kernel_timestamps_work() and SO_TIMESTAMPNS is not None:
+        if kernel_timestamps and kernel_timestamps_work() and SO_TIMESTAMPNS is not None:
             try:
                 sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
                 self._anc_size = socket.CMSG_SPACE(_TIMESPEC.size)
@@ -360,23 +364,26 @@ class LocalBus(BusABC):
         self._fileno: int = sock.fileno()
         self._rlist: list[int] = [self._fileno]
         self._sendto: Callable[..., int] = sock.sendto
+        self._recvfrom: Callable[..., tuple[bytes, Any]] = sock.recvfrom
         self._recvmsg: Callable[..., tuple[bytes, list[Any], int, Any]] = sock.recvmsg
+        self._fast_filters: tuple[tuple[int, int, int], ...] | None = None
         self._peers: list[str] = []
         self._peer_set: set[str] = set()
         self._waiters: dict[str, socket.socket] = {}  # connected sockets to wait for room
         self._dir_str: str = str(self.directory)
         self._dir_mtime_ns: int = -1
         self._next_scan: float = 0.0
-        self._joins: mmap.mmap | None = None
+        self._joins: mmap.mmap | bytes = b""  # b"": no token (b""[:8] never changes)
         self._joins_seen: bytes = b""
         self._closed: bool = False
         self.channel_info = f"hil_local channel {name!r} ({self.directory})" + (
             f", nominal {self.bitrate} bit/s" if self.bitrate else ""
         )
         try:
-            self._joins = self._open_joins()
-            if self._joins is not None:
-                self._joins[:8] = secrets.token_bytes(8)  # tell the others: list the directory
+            joins = self._open_joins()
+            if joins is not None:
+                joins[:8] = secrets.token_bytes(8)  # tell the others: list the directory
+                self._joins = joins
             self._rescan()
             join = HEADER.pack(VERSION, F_CONTROL, 0, CTRL_JOIN, time.time())
             self._deliver(join, None)
@@ -442,10 +449,10 @@ class LocalBus(BusABC):
         for w in self._waiters.values():
             w.close()
         self._waiters.clear()
-        if self._joins is not None:
+        if isinstance(self._joins, mmap.mmap):
             with contextlib.suppress(OSError, ValueError):
                 self._joins.close()
-            self._joins = None
+        self._joins = b""
         # the last node of the channel removes it (best effort: a node joining meanwhile makes
         # rmdir fail, or re-creates the directory and its join token)
         with contextlib.suppress(OSError):
@@ -469,8 +476,7 @@ class LocalBus(BusABC):
     # ------------------------------------------------------------------ peers
     def _rescan(self) -> None:
         """List the channel directory: add new peers, forget those whose file is gone."""
-        if self._joins is not None:
-            self._joins_seen = self._joins[:8]
+        self._joins_seen = self._joins[:8]
         try:
             self._dir_mtime_ns = os.stat(self.directory).st_mtime_ns
             names = os.listdir(self.directory)
@@ -486,8 +492,8 @@ class LocalBus(BusABC):
             self._peer_set = found
             self._peers = sorted(found)
 
-    def _maybe_rescan(self, now: float) -> None:
-        self._next_scan = now + self.rescan_interval_s
+    def _maybe_rescan(self) -> None:
+        self._next_scan = time.monotonic() + self.rescan_interval_s
         try:
             mtime = os.stat(self.directory).st_mtime_ns
         except OSError:
@@ -534,18 +540,53 @@ class LocalBus(BusABC):
         """
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
-        joins = self._joins
-        if joins is not None and joins[:8] != self._joins_seen:
+        if self._joins[:8] != self._joins_seen:
             self._rescan()  # a node joined
-        elif (now := time.monotonic()) >= self._next_scan:
-            self._maybe_rescan(now)  # safety net: the directory's mtime
+        elif not self.frames_sent & 63 and time.monotonic() >= self._next_scan:
+            self._maybe_rescan()  # safety net: the directory's mtime
+        if msg.is_remote_frame or msg.is_fd or msg.is_error_frame:
+            datagram = self._pack_special(msg)
+        else:  # the common classic data frame: few attribute reads, one struct.pack
+            arb = msg.arbitration_id
+            data = msg.data
+            if msg.is_extended_id:
+                if not 0 <= arb <= 0x1FFFFFFF:
+                    raise can.CanOperationError(f"29-bit arbitration id 0x{arb:X} out of range")
+                flags = F_EXTENDED
+            else:
+                if not 0 <= arb <= 0x7FF:
+                    raise can.CanOperationError(f"11-bit arbitration id 0x{arb:X} out of range")
+                flags = 0
+            if len(data) > 8:
+                raise can.CanOperationError(f"classic CAN frame with {len(data)} bytes (max 8)")
+            datagram = HEADER.pack(VERSION, flags, len(data), arb, time.time()) + data
+        sendto = self._sendto
+        full: list[str] | None = None
+        for peer in self._peers:
+            try:
+                sendto(datagram, MSG_DONTWAIT, peer)
+            except BlockingIOError:
+                full = [*full, peer] if full else [peer]
+            except OSError as exc:
+                self._peer_failed(peer, exc)
+        if self.receive_own_messages:
+            try:
+                sendto(datagram, MSG_DONTWAIT, self.path)
+            except BlockingIOError:
+                full = [*full, self.path] if full else [self.path]
+        self.frames_sent += 1
+        if full:
+            self._full(datagram, full, timeout)
+
+    def _pack_special(self, msg: Message) -> bytes:
+        """The datagram of a remote, error or CAN FD frame (checked)."""
         arb = msg.arbitration_id
-        ext = msg.is_extended_id
-        remote = msg.is_remote_frame
-        fd = msg.is_fd
+        ext = bool(msg.is_extended_id)
+        remote = bool(msg.is_remote_frame)
+        fd = bool(msg.is_fd)
         data = b"" if remote else msg.data
         n = msg.dlc if remote else len(data)
-        if arb < 0 or arb > (0x1FFFFFFF if ext else 0x7FF):
+        if not 0 <= arb <= (0x1FFFFFFF if ext else 0x7FF):
             raise can.CanOperationError(
                 f"arbitration id 0x{arb:X} out of range for a {'29' if ext else '11'}-bit id"
             )
@@ -554,50 +595,50 @@ class LocalBus(BusABC):
                 raise can.CanOperationError("CAN FD frame on a classic hil_local bus (fd=False)")
             if n not in FD_LENGTHS or remote:
                 raise can.CanOperationError(f"invalid CAN FD frame (length {n}, remote {remote})")
-        elif n > 8 or n < 0:
+        elif not 0 <= n <= 8:
             raise can.CanOperationError(f"classic CAN frame with {n} bytes (max 8)")
         flags = (
             ext
             | remote << 1
-            | msg.is_error_frame << 2
+            | bool(msg.is_error_frame) << 2
             | fd << 3
-            | msg.bitrate_switch << 4
-            | msg.error_state_indicator << 5
+            | (fd and bool(msg.bitrate_switch)) << 4
+            | (fd and bool(msg.error_state_indicator)) << 5
         )
-        datagram = HEADER.pack(VERSION, flags, n, arb, time.time()) + data
-        self._deliver(datagram, timeout)
-        self.frames_sent += 1
+        return HEADER.pack(VERSION, flags, n, arb, time.time()) + data
+
+    def _peer_failed(self, peer: str, exc: OSError) -> None:
+        if isinstance(exc, ConnectionRefusedError):
+            self._drop_peer(peer, stale=True)  # the file is there, nobody listens: it died
+        elif isinstance(exc, FileNotFoundError):
+            self._drop_peer(peer, stale=False)  # shut down and unlinked
+        else:
+            self.send_errors += 1
+            self._drop_peer(peer, stale=False)
+
+    def _full(self, datagram: bytes, full: list[str], timeout: float | None) -> None:
+        """Peers whose queue was full: wait for room if ``timeout > 0``, else drop and count."""
+        waited = timeout is not None and timeout > 0
+        if waited:
+            assert timeout is not None
+            full = self._wait_and_resend(datagram, full, time.monotonic() + timeout)
+        if full:
+            self.dropped_full += len(full)
+            if waited:
+                raise can.CanOperationError(
+                    f"hil_local: {len(full)} peer(s) kept a full queue for {timeout} s; "
+                    "frame dropped for them"
+                )
 
     def _deliver(self, datagram: bytes, timeout: float | None) -> None:
-        sendto = self._sendto
-        full: list[str] = []
+        """A control datagram to every peer (the join); failures only update the peer list."""
         for peer in self._peers:
             try:
-                sendto(datagram, MSG_DONTWAIT, peer)
+                self._sendto(datagram, MSG_DONTWAIT, peer)
             except BlockingIOError:
-                full.append(peer)
-            except ConnectionRefusedError:
-                self._drop_peer(peer, stale=True)  # the file is there, nobody listens: it died
-            except FileNotFoundError:
-                self._drop_peer(peer, stale=False)  # shut down and unlinked
-            except OSError:
-                self.send_errors += 1
-                self._drop_peer(peer, stale=False)
-        if self.receive_own_messages and not datagram[1] & F_CONTROL:
-            try:
-                sendto(datagram, MSG_DONTWAIT, self.path)
-            except BlockingIOError:
-                full.append(self.path)
-        if full:
-            if timeout is not None and timeout > 0:
-                full = self._wait_and_resend(datagram, full, time.monotonic() + timeout)
-            if full and not datagram[1] & F_CONTROL:
-                self.dropped_full += len(full)
-                if timeout is not None and timeout > 0:
-                    raise can.CanOperationError(
-                        f"hil_local: {len(full)} peer(s) kept a full queue for {timeout} s; "
-                        "frame dropped for them"
-                    )
+                pass  # it is busy, so it is alive: it learns about us from our frames
+            except OSError as exc:
+                self._peer_failed(peer, exc)
 
     def _wait_and_resend(self, datagram: bytes, full: list[str], deadline: float) -> list[str]:
         """Wait (in the kernel) for room in each full peer's queue, then send again."""
@@ -623,22 +664,43 @@ class LocalBus(BusABC):
                     break
                 except BlockingIOError:
                     continue
-                except OSError:
-                    self._drop_peer(peer, stale=False)
+                except OSError as exc:
+                    self._peer_failed(peer, exc)
                     break
         return left
 
     # ------------------------------------------------------------------ receive
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """Keep the filters as (id, mask, kind) tuples, matched on the datagram's header.
+
+        kind: 0 any id kind, 1 11-bit ids only, 2 29-bit ids only. Same rule as
+        ``BusABC._matches_filters``: ``(can_id ^ id) & can_mask == 0``.
+        """
+        if not filters:
+            self._fast_filters = None
+            return
+        compiled = []
+        for f in filters:
+            kind = 0 if "extended" not in f else (2 if f["extended"] else 1)
+            compiled.append((int(f["can_id"]), int(f["can_mask"]), kind))
+        self._fast_filters = tuple(compiled)
+
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """A frame, or None after ``timeout`` seconds (None: wait for ever; 0: do not wait).
+
+        Same contract as ``BusABC.recv``; the filters are applied below (``_apply_filters``),
+        so the generic wrapper with its clock reads and filter loop is skipped.
+        """
+        return self._recv_internal(timeout)[0]
+
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         """One frame: wait in ``select`` (if ``timeout`` is not 0) then a non-blocking read.
 
-        Waiting first saves a failed read (and its exception, ~4 us) in the common case of a
-        loop that waits for a frame that has not come yet; ``timeout=0`` only reads.
+        Waiting first saves a failed read (and its exception) in the common case of a loop
+        that waits for a frame that has not come yet; ``timeout=0`` only reads.
         """
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
-        recvmsg = self._recvmsg
-        anc_size = self._anc_size
         rlist = self._rlist
         wait = timeout
         deadline = time.monotonic() + timeout if timeout is not None and timeout > 0 else None
@@ -646,53 +708,76 @@ class LocalBus(BusABC):
             if wait is None:
                 select.select(rlist, [], [])
             elif wait > 0 and not select.select(rlist, [], [], wait)[0]:
-                return None, False
+                return None, True
             try:
-                raw, anc, flags, addr = recvmsg(MAX_DATAGRAM + 1, anc_size, MSG_DONTWAIT)
+                if self._anc_size:
+                    raw, anc, _, addr = self._recvmsg(
+                        MAX_DATAGRAM + 1, self._anc_size, MSG_DONTWAIT
+                    )
+                else:
+                    raw, addr = self._recvfrom(MAX_DATAGRAM + 1, MSG_DONTWAIT)
+                    anc = None
             except BlockingIOError:
                 if wait is not None and wait <= 0:
-                    return None, False
+                    return None, True
             except OSError as exc:
                 raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
             else:
-                if addr and addr not in self._peer_set and isinstance(addr, str):
+                if addr not in self._peer_set and addr and isinstance(addr, str):
                     self._add_peer(addr)
-                msg = self._decode(raw, anc, flags, addr)
+                msg = self._decode(raw, anc, addr)
                 if msg is not None:
                     self.frames_received += 1
-                    return msg, False
+                    return msg, True
             if deadline is not None:
                 wait = max(deadline - time.monotonic(), 0.0)
 
-    def _decode(self, raw: bytes, anc: list[Any], flags: int, addr: Any) -> Message | None:
-        """The message in a datagram, or None (counted) for a control or malformed datagram."""
+    def _decode(self, raw: bytes, anc: list[Any] | None, addr: Any) -> Message | None:
+        """The message in a datagram; None (counted) for a control, malformed or filtered one."""
         size = len(raw)
-        if size < HEADER_SIZE or flags & MSG_TRUNC:
+        if not HEADER_SIZE <= size <= MAX_DATAGRAM:
             self.dropped_malformed += 1
             return None
         version, fl, dlc, arb, ts = HEADER.unpack_from(raw)
-        info = _FLAGS[fl]
         n = size - HEADER_SIZE
-        if info is None or version != VERSION:
-            if fl != F_CONTROL or version != VERSION or n or dlc:
-                self.dropped_malformed += 1
-            return None  # a join: its sender was added as a peer by the caller
-        ext, remote, error, fd, brs, esi, id_max = info
-        if arb > id_max or (
-            (n or dlc > 8)
-            if remote
-            else (n != dlc or (dlc > 8 and (not fd or n not in FD_LENGTHS)))
-        ):
+        if version != VERSION:
             self.dropped_malformed += 1
             return None
-        if fd and not self._fd:
-            self.dropped_fd += 1
-            return None
+        if fl <= F_EXTENDED:  # the common classic data frame
+            if n != dlc or dlc > 8 or arb > (0x1FFFFFFF if fl else 0x7FF):
+                self.dropped_malformed += 1
+                return None
+            ext = fl == F_EXTENDED
+            remote = error = fd = brs = esi = False
+        else:
+            info = _FLAGS[fl]
+            if info is None:
+                if fl != F_CONTROL or n or dlc:
+                    self.dropped_malformed += 1
+                return None  # a join: its sender was added as a peer by the caller
+            ext, remote, error, fd, brs, esi, id_max = info
+            if arb > id_max or (
+                (n or dlc > 8)
+                if remote
+                else (n != dlc or (dlc > 8 and (not fd or n not in FD_LENGTHS)))
+            ):
+                self.dropped_malformed += 1
+                return None
+            if fd and not self._fd:
+                self.dropped_fd += 1
+                return None
+        filters = self._fast_filters
+        if filters is not None:
+            for can_id, mask, kind in filters:
+                if (can_id ^ arb) & mask == 0 and (not kind or kind == 1 + ext):
+                    break
+            else:
+                return None
         if anc:
             try:
                 sec, nsec = _TIMESPEC.unpack_from(anc[0][2])
                 ts = sec + nsec * 1e-9
-            except struct.error:
+            except (struct.error, IndexError):
                 pass  # keep the sender's stamp
         # positional: Message(timestamp, arbitration_id, is_extended_id, is_remote_frame,
         # is_error_frame, channel, dlc, data, is_fd, is_rx, bitrate_switch, error_state_indicator)

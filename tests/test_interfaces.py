@@ -443,7 +443,7 @@ def test_hil_local_unusable_directory_is_a_clear_error(tmp_path: Path) -> None:
         LocalBus("x", socket_dir=blocker)
     with pytest.raises(can.CanInitializationError, match="parent does not exist"):
         LocalBus("x", socket_dir=tmp_path / "missing" / "deeper")
-    with pytest.raises(can.CanInitializationError, match="108|107|shorter"):
+    with pytest.raises(can.CanInitializationError, match="shorter directory"):
         LocalBus("x", socket_dir=tmp_path / ("d" * 100))
 
 
@@ -462,6 +462,32 @@ def test_hil_local_stale_socket_file_is_removed_without_error(
     b.send(msg)
     assert_same(a.recv(RX_TIMEOUT_S), msg)
     assert a.peers == [b.path] and b.peers == [a.path]
+
+
+def test_hil_local_channels_of_killed_runs_are_swept(tmp_path: Path) -> None:
+    dead = tmp_path / "hil-1-deadbeef"
+    dead.mkdir(mode=0o700)
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        s.bind(str(dead / "999999-deadbeef"))  # closed without unlink: a killed node
+    (dead / localbus.JOINS_FILE).write_bytes(bytes(8))
+    old = time.time() - 60
+    os.utime(dead, (old, old))
+    live = LocalBus("live", socket_dir=tmp_path)
+    try:
+        assert not dead.exists()
+        young = tmp_path / "young"
+        young.mkdir(mode=0o700)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.bind(str(young / "999998-deadbeef"))
+        assert localbus.sweep_stale_channels(tmp_path) == 0  # too recent: a node may be joining
+        assert young.exists()
+        os.utime(young, (old, old))
+        assert localbus.sweep_stale_channels(tmp_path) == 1
+        assert Path(live.path).exists()  # a channel with a live node is never swept
+        os.utime(Path(live.path).parent, (old, old))
+        assert localbus.sweep_stale_channels(tmp_path) == 0 and Path(live.path).exists()
+    finally:
+        live.shutdown()
 
 
 def test_hil_local_malformed_datagrams_are_counted_and_dropped(
@@ -545,3 +571,41 @@ def test_hil_local_frames_both_ways_with_another_process(channel: str) -> None:
             child.kill()
             child.wait(5)
         bus.shutdown()
+
+
+# ---------------------------------------------------------------------------- the floor
+
+
+def test_floor_ping_pong_over_hil_local(channel: str) -> None:
+    from hil.bus import BusConfig
+    from hil.floor import measure_floor
+
+    res = measure_floor(
+        BusConfig("hil_local", channel), rate_hz=1000.0, duration_s=0.3, warmup_s=0.05
+    )
+    assert (res["interface"], res["channel"], res["wait_strategy"]) == (
+        "hil_local",
+        channel,
+        "blocking",
+    )
+    assert res["samples"] + res["skipped_periods"] == 300
+    rt = res["round_trip_us"]
+    assert rt["count"] >= 0.8 * res["samples"]  # a busy host loses a few, not most
+    assert 0 < rt["min"] <= rt["p50"] <= rt["p99"] <= rt["max"] < 1e6
+    assert res["missed_samples"] == res["answered_late"] + res["unanswered"]
+    assert set(res["realtime"]) == {"sender", "echo"}
+    assert not list(Path(localbus.base_dir()).glob(f"{channel}/*"))  # both ends shut down
+
+
+def test_floor_without_an_echo_is_a_clear_error_not_a_hang(channel: str) -> None:
+    from hil.errors import PeerTimeout
+    from hil.floor import PING_ID, PONG_ID, CanTransport, run_sender
+
+    t = CanTransport(LocalBus(channel), "blocking", PING_ID, PONG_ID)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(PeerTimeout, match="did not answer"):
+            run_sender(t, 1000.0, 0.1, handshake_s=0.2)
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        t.close()
