@@ -36,6 +36,7 @@ from controller.supply_pressure import SupplyPressureParams
 from controller.trajectory import Trajectory, reference_kernel, trajectory_array
 from plant_emulator.errors import InvalidInput, ParameterError
 from plant_emulator.hydraulics import params_array
+from plant_emulator.jit import direct
 from plant_emulator.params import BAR, PlantParams
 
 
@@ -115,6 +116,7 @@ class Controller:
         self._o = np.zeros((5, 8))
         self._s = kernels.new_state()
         self._traj = trajectory_array(trajectory)
+        self._step_fn = kernels.step_on_trajectory
         self.observer: ExtendedStateObserver | None = None
         if self.kind != kernels.PID:
             obs_params = ObserverParams(
@@ -187,9 +189,13 @@ class Controller:
         if not (math.isfinite(position_m) and math.isfinite(t_s)):
             raise InvalidInput(f"non-finite measurement: t_s={t_s!r}, position_m={position_m!r}")
         if self._traj is not None:
-            yd, yd1, yd2, yd3 = reference_kernel(self._traj, float(t_s))
-        else:
-            yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
+            u1, u2 = self._step_fn(
+                self._p, self._c, self._o, self._s, self._traj, float(t_s), float(position_m)
+            )
+            if self._step_fn is kernels.step_on_trajectory:  # compiled now: take its entry
+                self._step_fn = direct(kernels.step_on_trajectory)
+            return u1, u2
+        yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
         u1, u2 = kernels.step(
             self._p, self._c, self._o, self._s, float(position_m), yd, yd1, yd2, yd3
         )

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from controller.trajectory import reference_kernel
 from plant_emulator.hydraulics import (
     A1,
     A2,
@@ -402,6 +403,15 @@ def step(
     else:
         _backstepping(p, c, o, s, y, yd, yd1, yd2, yd3)
     return s[S_U1], s[S_U2]
+
+
+@njit(cache=True, error_model="numpy")
+def step_on_trajectory(
+    p: Array, c: Array, o: Array, s: Array, tr: Array, t: float, y: float
+) -> tuple[float, float]:
+    """:func:`step` with the reference of the compiled trajectory ``tr`` at t: one call."""
+    yd, yd1, yd2, yd3 = reference_kernel(tr, t)
+    return step(p, c, o, s, y, yd, yd1, yd2, yd3)
 
 
 @njit(cache=True, error_model="numpy")

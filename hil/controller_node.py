@@ -25,7 +25,6 @@ from hil.frames import (
     ValveCommand,
     ValveState,
     encode_command,
-    position_from_fields,
 )
 from hil.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
 from plant_emulator.errors import InvalidInput, ParameterError
@@ -161,6 +160,11 @@ class ControllerNode:
         self.supervisor = StreamSupervisor(self.safety.trust)
         self.log = RateLimitedLog("hil controller")
         self._assembler = GroupAssembler(codec, "position")
+        order = ("u1_v", "u2_v", "mode")
+        self._command_encoders = []
+        for m in codec.messages("command"):
+            enc = codec.message_encoder(m.name)
+            self._command_encoders.append((enc, [order.index(f) for f in enc.field_names]))
         self._position_names = {m.name for m in codec.messages("position")}
         self.last_sample: int | None = None
         self.k = -1  # unwrapped index of the last answered sample
@@ -208,6 +212,11 @@ class ControllerNode:
         self.state = "FAULT"
         self.fault_reason = reason
         self._good_in_fault = 0
+
+    def _command(self, sample: int, u1: float, u2: float, mode: Mode) -> list[Frame]:
+        """The command frames (one per message of the command group; EncodeError as encode)."""
+        values = (u1, u2, float(mode))
+        return [enc.encode([values[i] for i in idx], sample) for enc, idx in self._command_encoders]
 
     def _add_event(self, t_ns: int, t_s: float, what: str) -> None:
         if len(self.events) < MAX_EVENTS:
@@ -302,16 +311,17 @@ class ControllerNode:
         fields = self._assembler.add(part)
         if fields is None or part.sample is None:
             return []
-        try:
-            pos = position_from_fields(part.sample, fields)
-        except DecodeError as exc:
-            self._reject(exc.reason, str(exc))
+        status_code = fields.get("sensor_status", 0.0)
+        if status_code != 0.0:
+            if status_code != status_code:  # NaN: an unknown code
+                self._reject("out_of_range", "sensor status code unknown")
+            else:
+                self._reject("sensor_fault", f"sensor reports status {int(status_code)}")
             return []
-        if pos.sensor_status != 0:
-            self._reject("sensor_fault", f"sensor reports status {pos.sensor_status}")
-            return []
+        sample = part.sample
+        y_m = fields["position_m"]
         if self.last_sample is not None:
-            d = sample_delta(pos.sample, self.last_sample)
+            d = sample_delta(sample, self.last_sample)
             if d == 0:  # the emulator repeated a sample we answered: answer it again
                 self.counters.add("repeated_samples")
                 return list(self._last_frames)
@@ -320,15 +330,15 @@ class ControllerNode:
             k = self.k + d
         else:
             d = 1
-            k = pos.sample
-        if not self._plausible(pos.position_m, d, k, t_rx_ns):
+            k = sample
+        if not self._plausible(y_m, d, k, t_rx_ns):
             return []
         self._last_valid_ns = t_rx_ns
         if self.state == "FAULT":
-            return self._in_fault(k, pos.sample, pos.position_m, t_rx_ns)
+            return self._in_fault(k, sample, y_m, t_rx_ns)
         if d > 1:
-            self.controller.coast(pos.position_m, d - 1)
-        return self._answer(k, pos.sample, pos.position_m, t_rx_ns)
+            self.controller.coast(y_m, d - 1)
+        return self._answer(k, sample, y_m, t_rx_ns)
 
     def _plausible(self, y: float, d: int, k: int, t_ns: int) -> bool:
         """Freeze and jump checks of the sensor; False: do not use this sample."""
@@ -337,9 +347,14 @@ class ControllerNode:
             self._same_count += d
         else:
             self._same_count = 0
-        moving = abs(self.controller.reference(k * self.period_s)[1]) > s.freeze_speed_mps
-        moving = moving or abs(self.controller.velocity_estimate_mps) > s.freeze_speed_mps
-        if self._same_count >= s.freeze_samples and moving and self.state != "FAULT":
+        if (
+            self._same_count >= s.freeze_samples
+            and self.state != "FAULT"
+            and (
+                abs(self.controller.reference(k * self.period_s)[1]) > s.freeze_speed_mps
+                or abs(self.controller.velocity_estimate_mps) > s.freeze_speed_mps
+            )
+        ):
             self.counters.add("sensor_freeze_detected")
             self.first_seen.setdefault("sensor_freeze", k * self.period_s)
             self._fault(
@@ -408,7 +423,7 @@ class ControllerNode:
             if (y >= self.soft_max_m and u1 > 0.0) or (y <= self.soft_min_m and u1 < 0.0):
                 self.counters.add("soft_limit_clamps")  # never drive further out of the stroke
                 u1 = 0.0
-            frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.ACTIVE))
+            frames = self._command(sample, u1, u2, Mode.ACTIVE)
             self.state = "ACTIVE"
         except (InvalidInput, EncodeError) as exc:
             self.counters.add(f"unusable_{type(exc).__name__}")
@@ -464,7 +479,7 @@ class ControllerNode:
         for m in self.codec.messages("status"):
             part = {key: v for key, v in values.items() if key in m.fields}
             try:
-                frames += self.codec.encode("status", part, sample)
+                frames.append(self.codec.encode_message(m.name, part, sample))
             except EncodeError:
                 self.counters.add("status_out_of_range")
         return frames
@@ -498,6 +513,11 @@ Receiver = Callable[[float], "Frame | None"]
 class ControllerRunSettings:
     idle_timeout_s: float = 10.0  # stop when no position frame came for this long (after start)
     startup_timeout_s: float = 30.0  # ... or before the first one
+    # "block": blocking receives; "hybrid": poll from spin_s before the next position frame is
+    # due (the last one's arrival + period) until spin_s after it, block otherwise; "spin"
+    wait: str = "block"
+    spin_s: float = 100e-6
+    period_s: float = 1e-3
 
 
 def run_controller(
@@ -514,11 +534,22 @@ def run_controller(
     Per frame: receive (blocking), decode and check, step, encode, send; then the bookkeeping
     (record, status frames) and ``idle()`` (the bus's deferred statistics), after the command."""
     last_rx = now_ns()
+    period_ns = round(settings.period_s * 1e9)
+    spin_ns = round(settings.spin_s * 1e9) if settings.wait == "hybrid" else 0
     while not stop():
         wait = 0.05
         deadline = node.deadline_ns()
+        now = now_ns()
         if deadline is not None:
-            wait = min(wait, max(0.0, (deadline - now_ns()) / 1e9))
+            wait = min(wait, max(0.0, (deadline - now) / 1e9))
+        if settings.wait == "spin":
+            wait = 0.0
+        elif spin_ns and node.answered:
+            due = last_rx + period_ns
+            if due - spin_ns <= now < due + spin_ns:
+                wait = 0.0
+            elif now < due - spin_ns:
+                wait = min(wait, (due - spin_ns - now) / 1e9)
         f = recv(wait)
         t = now_ns()
         if f is None:

@@ -18,7 +18,6 @@ from typing import Any
 
 import can
 
-from hil.bus import to_message
 from hil.canbits import frame_bits
 from hil.codec import Frame
 from hil.errors import BusError
@@ -56,6 +55,7 @@ class BusPort:
         now_ns: Callable[[], int] = time.monotonic_ns,
         wait_until_ns: Callable[[int], None] | None = None,
         log_path: Path | None = None,
+        drop_own_echo: bool | None = None,
     ) -> None:
         self.bus = bus
         self.wire_bitrate = wire_bitrate
@@ -85,11 +85,22 @@ class BusPort:
         self.frames_tx = 0
         self.frames_rx = 0
         # udp_multicast loops a sender's datagrams back to it; a real bus does not. Frames equal
-        # to one we sent recently are that echo: dropped and counted, not seen twice.
+        # to one we sent recently are that echo: dropped and counted, not seen twice. Only for
+        # interfaces that do it (the check costs microseconds a frame).
+        if drop_own_echo is None:
+            drop_own_echo = "udp_multicast" in str(getattr(bus, "channel_info", "")).lower() or (
+                type(bus).__name__ == "UdpMulticastBus"
+            )
+        self._drop_own_echo = bool(drop_own_echo)
         self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=64)
 
     def send(self, frame: Frame) -> None:
-        msg = to_message(frame)
+        msg = can.Message(
+            arbitration_id=frame.arbitration_id,
+            data=frame.data,
+            is_extended_id=frame.is_extended_id,
+            check=False,
+        )
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
@@ -105,7 +116,8 @@ class BusPort:
         if self.wire_bitrate:
             start = max(self._now_ns(), self._wire_free_ns)
             self._wire_free_ns = start + self._wire_ns(frame)
-        self._recent_tx.append((frame.arbitration_id, frame.data))
+        if self._drop_own_echo:
+            self._recent_tx.append((frame.arbitration_id, frame.data))
         self.frames_tx += 1
         self._pending.append((time.monotonic_ns(), frame, False))
 
@@ -183,6 +195,29 @@ class BusPort:
         self._recv_errors_in_row = 0
         if msg is None:
             return None
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            return self._unusual(msg)
+        ts = msg.timestamp
+        if ts:
+            if self._last_rx_timestamp is not None and ts < self._last_rx_timestamp - 1e-3:
+                self.counters.add("timestamp_backwards")  # counted; control never uses rx stamps
+                self.log.event(
+                    "timestamp backwards", f"{ts:.6f} after {self._last_rx_timestamp:.6f}"
+                )
+            self._last_rx_timestamp = ts
+        frame = Frame(msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id))
+        if self._drop_own_echo:
+            key = (frame.arbitration_id, frame.data)
+            if key in self._recent_tx:
+                self._recent_tx.remove(key)
+                self.counters.add("own_echo")
+                return None
+        self.frames_rx += 1
+        self._pending.append((time.monotonic_ns(), frame, True))
+        return frame, float(ts or 0.0)
+
+    def _unusual(self, msg: can.Message) -> tuple[Frame, float] | None:
+        """Error, remote and CAN FD frames: counted, and an FD frame of up to 8 bytes passed on."""
         if msg.is_error_frame:
             self.counters.add("error_frames")
             self.log.event(
@@ -193,24 +228,13 @@ class BusPort:
             self.counters.add("remote_frames")
             self.log.event("remote frame", f"ID 0x{msg.arbitration_id:X}")
             return None
-        if msg.is_fd and len(msg.data) > 8:
+        if len(msg.data) > 8:
             self.counters.add("rejected_fd_frames")
             self.log.event(
                 "CAN FD frame", f"ID 0x{msg.arbitration_id:X} with {len(msg.data)} bytes"
             )
             return None
-        ts = msg.timestamp
-        if ts and self._last_rx_timestamp is not None and ts < self._last_rx_timestamp - 1e-3:
-            self.counters.add("timestamp_backwards")  # counted; control never uses rx stamps
-            self.log.event("timestamp backwards", f"{ts:.6f} after {self._last_rx_timestamp:.6f}")
-        if ts:
-            self._last_rx_timestamp = ts
         frame = Frame(msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id))
-        key = (frame.arbitration_id, frame.data)
-        if key in self._recent_tx:
-            self._recent_tx.remove(key)
-            self.counters.add("own_echo")
-            return None
         self.frames_rx += 1
         self._pending.append((time.monotonic_ns(), frame, True))
         return frame, float(msg.timestamp or 0.0)

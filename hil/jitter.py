@@ -1,9 +1,14 @@
-"""``hil jitter``: the timing benchmark of the closed loop over a bus.
+"""``hil jitter``: the timing benchmark of the closed loop over a bus, against its floor.
 
-Runs emulator and controller in real time (the same processes as ``hil run``) for a chosen
-duration and rate, with the wire-time model off, on, or both, and reports per-cycle timing as
-percentiles, counts of missed and late samples, the bus load, and the conditions of the
-measurement (interface, rate, real-time settings granted or refused, machine).
+First the *floor* (:mod:`hil.floor`): a minimal ping-pong between two processes over the same
+bus, at the same rate, with the same real-time settings, for ``--floor-duration-s``: what this
+host and transport can do at all (its host stalls included). Then the loop itself: emulator and
+controller in real time (the same processes as ``hil run``) for ``--duration-s``, with the
+wire-time model off (default), on, or both. It reports per-cycle timing as percentiles, counts of
+missed and late samples and of the emulator's slips, the bus load, and the conditions of the
+measurement (interface, rate, real-time settings granted or refused, machine), and writes
+``timing.json`` with ``floor`` beside the loop's figures and ``against_floor``: the loop's excess
+over the floor (missed fraction ratio, round-trip p50/p99 differences) measured in the same run.
 """
 
 from __future__ import annotations
@@ -25,8 +30,12 @@ FIGURES = (
     ("lateness_us", "sensor frame lateness vs deadline"),
     ("latency_us", "sensor -> command sent (controller)"),
     ("round_trip_us", "sensor -> command received (emulator)"),
-    ("controller_compute_us", "controller compute"),
+    ("controller_compute_us", "controller compute (control law)"),
     ("plant_compute_us", "emulator compute per sample"),
+)
+TABLE_FIGURES = (
+    *FIGURES,
+    ("controller_handling_us", "controller frame in -> command out"),
 )
 
 
@@ -35,21 +44,69 @@ def add_jitter_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wire-model",
         choices=("off", "on", "both"),
-        default="both",
-        help="wire-time model: off, on, or both runs one after the other (default both)",
+        default="off",
+        help="wire-time model: off (default), on, or both runs one after the other",
+    )
+    p.add_argument(
+        "--floor-duration-s",
+        type=float,
+        default=10.0,
+        help="length of the floor measurement before the loop (default 10; 0: skip it)",
     )
 
 
-def format_table(runs: dict[str, dict[str, Any]]) -> str:
+def against_floor(loop: dict[str, Any], floor: dict[str, Any]) -> dict[str, Any]:
+    """The loop's figures relative to the floor of the same run (see the module docstring)."""
+    lm = loop["missed_samples"] / max(loop["samples"], 1)
+    fm = floor["missed_samples"] / max(floor["samples"], 1)
+    lr, fr = loop["round_trip_us"], floor["round_trip_us"]
+    out: dict[str, Any] = {
+        "missed_fraction": lm,
+        "floor_missed_fraction": fm,
+        "missed_ratio": lm / fm if fm > 0 else None,
+        "round_trip_p50_excess_us": None,
+        "round_trip_p99_excess_us": None,
+    }
+    if lr.get("p50") is not None and fr.get("p50") is not None:
+        out["round_trip_p50_excess_us"] = lr["p50"] - fr["p50"]
+        out["round_trip_p99_excess_us"] = lr["p99"] - fr["p99"]
+    # the issue's acceptance figures, evaluated here so that every run says where it stands
+    out["missed_within_1.5x_floor_plus_0.05pp"] = lm <= 1.5 * fm + 0.0005
+    if out["round_trip_p50_excess_us"] is not None:
+        out["p50_within_floor_plus_40us"] = out["round_trip_p50_excess_us"] <= 40.0
+        out["p99_within_floor_plus_100us"] = out["round_trip_p99_excess_us"] <= 100.0
+    return out
+
+
+def format_table(runs: dict[str, dict[str, Any]], floor: dict[str, Any] | None = None) -> str:
     lines = []
+    if floor is not None:
+        fr = floor["round_trip_us"]
+        lines.append(
+            f"floor ({floor['interface']}, {floor['duration_s']:g} s): {floor['samples']} periods, "
+            f"missed {floor['missed_samples']}, round trip p50 {fr['p50']:.1f} / p99 "
+            f"{fr['p99']:.1f} / max {fr['max']:.1f} us"
+        )
     for label, t in runs.items():
+        sl = t.get("slips") or {}
         lines.append(
             f"{label}: {t['samples']} samples at {t['rate_hz']:g} Hz, missed {t['missed_samples']}, "
             f"late {t['late_commands']}, skipped {t['skipped_samples']}, overruns {t['overruns']}, "
-            f"bus load {t['bus_load_pct']:.1f} %"
+            f"slips {sl.get('count', 0)} ({sl.get('total_ms', 0.0):.1f} ms, max "
+            f"{sl.get('max_ms', 0.0):.1f} ms), bus load {t['bus_load_pct']:.1f} %"
         )
+        af = t.get("against_floor")
+        if af is not None:
+            p50 = af["round_trip_p50_excess_us"]
+            p99 = af["round_trip_p99_excess_us"]
+            lines.append(
+                f"  against the floor: missed {af['missed_fraction'] * 100:.2f} % vs "
+                f"{af['floor_missed_fraction'] * 100:.2f} %, round trip p50 "
+                f"{'-' if p50 is None else f'{p50:+.1f}'} us, p99 "
+                f"{'-' if p99 is None else f'{p99:+.1f}'} us"
+            )
         lines.append(f"  {'figure (us)':<40}{'p50':>9}{'p90':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
-        for key, text in FIGURES:
+        for key, text in TABLE_FIGURES:
             s = t[key]
             cells = "".join(
                 f"{s[q]:>9.1f}" if s[q] is not None else f"{'-':>9}"
@@ -136,6 +193,8 @@ def _per_sample(
 
 def cmd_jitter(args: argparse.Namespace) -> int:
     from hil.bus import free_udp_port
+    from hil.floor import measure_floor
+    from hil.rt import options_from_args, parse_cpus
 
     args.mode = "realtime"
     args.log_format = "log"
@@ -143,6 +202,25 @@ def cmd_jitter(args: argparse.Namespace) -> int:
     out = prepare_out(args.out)
     bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
     modes = {"off": [False], "on": [True], "both": [False, True]}[args.wire_model]
+    floor: dict[str, Any] | None = None
+    if args.floor_duration_s > 0:
+        log(
+            f"hil jitter: floor first: minimal ping-pong over {bus_cfg.describe()} at "
+            f"{scenario.rate_hz:g} Hz for {args.floor_duration_s:g} s"
+        )
+        floor = measure_floor(
+            bus_cfg,
+            rate_hz=scenario.rate_hz,
+            duration_s=args.floor_duration_s,
+            rt=options_from_args(args),
+            echo_cpus=parse_cpus(args.controller_cpus) or None,
+            sender_cpus=parse_cpus(args.plant_cpus) or None,
+        )
+        fr = floor["round_trip_us"]
+        log(
+            f"hil jitter: floor: round trip p50 {fr['p50']:.0f} us, p99 {fr['p99']:.0f} us, "
+            f"missed {floor['missed_samples']} of {floor['samples']}"
+        )
     runs: dict[str, dict[str, Any]] = {}
     arrays: dict[str, dict[str, np.ndarray]] = {}
     for wire in modes:
@@ -171,11 +249,13 @@ def cmd_jitter(args: argparse.Namespace) -> int:
             "realtime_controller": cres.get("realtime"),
             "machine": pres.get("machine"),
         }
+        if floor is not None:
+            t["against_floor"] = against_floor(t, floor)
         runs[label] = t
         arrays[label] = _per_sample(plant, ctrl, scenario.rate_hz)
-    doc = {**next(iter(runs.values())), "runs": runs}
+    doc = {**next(iter(runs.values())), "floor": floor, "runs": runs}
     (out / "timing.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     plot(runs, arrays, out / "timing.png")
-    print(format_table(runs))
+    print(format_table(runs, floor))
     log(f"wrote {out / 'timing.json'}, {out / 'timing.png'}, {out / 'timing_timeline.png'}")
     return 0

@@ -457,6 +457,7 @@ class PlantEmulator:
 
 
 Sender = Callable[[Frame], None]
+WAITS = ("block", "hybrid", "spin")
 #: A receive with a timeout (s): a frame and its arrival time (monotonic ns), or None.
 Receiver = Callable[[float], "tuple[Frame, int] | None"]
 
@@ -471,10 +472,18 @@ class PlantRunSettings:
     # strict wall clock and "skip" the missed samples (a sensor's fixed grid) or "burst" them
     catch_up: str = "slip"
     slip_threshold_s: float = 0.0  # lateness that counts as the emulator's own (0: period/4)
+    # realtime waits: "block" (blocking receives with a timeout), "hybrid" (blocking, but polling
+    # the last spin_s before the deadline and the first spin_s after the sensor frame), "spin"
+    wait: str = "block"
+    spin_s: float = 100e-6
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ParameterError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.wait not in WAITS:
+            raise ParameterError(f"wait must be one of {WAITS}, got {self.wait!r}")
+        if not self.spin_s >= 0.0:
+            raise ParameterError(f"spin_s must be >= 0, got {self.spin_s!r}")
         if self.catch_up not in POLICIES:
             raise ParameterError(f"catch_up must be one of {POLICIES}, got {self.catch_up!r}")
 
@@ -531,9 +540,15 @@ def run_plant(
         slip_threshold_ns=round(settings.slip_threshold_s * NS),
     )
     frames = emu.sensor_frames()
+    spin_ns = round(settings.spin_s * NS)
+    if settings.wait == "spin":
+        spin_ns = 2 * period_ns
+    elif settings.wait == "block":
+        spin_ns = 0
     while not emu.finished and not stop():
         # 1. wait for the deadline, taking what arrives meanwhile (for the coming interval)
-        _receive_until(emu, recv, clock, sched.deadline_ns(sched.index), None)
+        due = sched.deadline_ns(sched.index)
+        _receive_until(emu, recv, clock, due, None, due - spin_ns, due)
         k, deadline = sched.arrive(clock.now_ns())
         if k > emu.k:  # skip policy: whole periods lost; physics integrates through them
             while emu.k < k and not emu.finished:
@@ -552,7 +567,7 @@ def run_plant(
             send(f)
         # 3. its answer, until the next deadline
         end = deadline + period_ns
-        _receive_until(emu, recv, clock, end, deadline)
+        _receive_until(emu, recv, clock, end, deadline, deadline, deadline + spin_ns)
         if not emu.has_answer() and clock.now_ns() > end + sched.slip_threshold_ns:
             # the emulator woke late: an answer may be waiting that arrived in time
             while not emu.has_answer() and (got := recv(0.0)) is not None:
@@ -579,14 +594,25 @@ def _take(emu: PlantEmulator, got: tuple[Frame, int], deadline_ns: int | None) -
 
 
 def _receive_until(
-    emu: PlantEmulator, recv: Receiver, clock: Clock, end_ns: int, deadline_ns: int | None
+    emu: PlantEmulator,
+    recv: Receiver,
+    clock: Clock,
+    end_ns: int,
+    deadline_ns: int | None,
+    spin_from_ns: int = 0,
+    spin_until_ns: int = 0,
 ) -> None:
-    """Blocking receives until ``end_ns`` (or, with ``deadline_ns``, until the answer is in)."""
+    """Receives until ``end_ns`` (or, with ``deadline_ns``, until the answer is in): blocking
+    in the kernel, except inside [spin_from_ns, spin_until_ns), where it polls."""
     while deadline_ns is None or not emu.has_answer():
         now = clock.now_ns()
         if now >= end_ns:
             return
-        got = recv((end_ns - now) / NS)
+        if spin_from_ns <= now < spin_until_ns:
+            got = recv(0.0)
+        else:
+            until = spin_from_ns if now < spin_from_ns < end_ns else end_ns
+            got = recv((until - now) / NS)
         if got is not None:
             _take(emu, got, deadline_ns)
 

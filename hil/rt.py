@@ -184,6 +184,24 @@ def add_rt_options(p: Any, pin: tuple[str, ...] = ("--cpus",)) -> Any:
     return g
 
 
+def add_wait_options(g: Any) -> None:
+    """How a node's loop waits for its next frame (``hil plant``, ``hil controller``, ``hil run``)."""
+    g.add_argument(
+        "--wait",
+        choices=("block", "hybrid", "spin"),
+        default="block",
+        help="how the loop waits: 'block' in the kernel with a timeout (default), 'hybrid': "
+        "block, but poll the bus for --spin-us around the moment a frame is due (keeps a "
+        "virtual CPU awake), 'spin': poll all the time",
+    )
+    g.add_argument(
+        "--spin-us",
+        type=float,
+        default=100.0,
+        help="hybrid wait: the polling window around a due frame, in us (default 100)",
+    )
+
+
 def options_from_args(args: Any) -> RealtimeOptions:
     return RealtimeOptions(
         fifo_priority=args.rt_priority,

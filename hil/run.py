@@ -43,7 +43,14 @@ from hil.fault_spec import FaultRule, parse_faults, rules_to_spec
 from hil.io import BusPort
 from hil.plant_faults import PlantFaults
 from hil.plant_node import MODES, PlantEmulator, PlantRunSettings, run_plant
-from hil.rt import add_rt_options, apply_realtime, machine_info, options_from_args, release_realtime
+from hil.rt import (
+    add_rt_options,
+    add_wait_options,
+    apply_realtime,
+    machine_info,
+    options_from_args,
+    release_realtime,
+)
 from hil.scenario_args import log, scenario_from_args
 from hil.sim import CONTROLLER_SERIES, PLANT_SERIES, Scenario, SimResult, merge_series
 from hil.warmup import warm_up
@@ -213,7 +220,7 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
         "(default 0: a quarter period)",
     )
     add_wire_time_option(p)
-    add_rt_options(p)
+    add_wait_options(add_rt_options(p))
     add_bus_options(p)
 
 
@@ -276,6 +283,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
         start_delay_s=args.start_delay_s,
         catch_up=args.catch_up,
         slip_threshold_s=args.slip_threshold_s,
+        wait=args.wait,
+        spin_s=args.spin_us * 1e-6,
     )
     warm = warm_up(codec)
     log(f"hil plant: compiled kernels ready in {warm:.2f} s (numba cache {jit_cache_dir()})")
@@ -415,7 +424,7 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     )
     add_fault_options(p)
     add_wire_time_option(p)
-    add_rt_options(p)
+    add_wait_options(add_rt_options(p))
     add_bus_options(p)
 
 
@@ -476,7 +485,12 @@ def cmd_controller(args: argparse.Namespace) -> int:
             node,
             port.send,
             port.recv,
-            ControllerRunSettings(idle_timeout_s=args.idle_timeout_s),
+            ControllerRunSettings(
+                idle_timeout_s=args.idle_timeout_s,
+                wait=args.wait,
+                spin_s=args.spin_us * 1e-6,
+                period_s=period,
+            ),
             stop=lambda: flag.stop,
             idle=port.flush,
         )
@@ -664,6 +678,10 @@ def run_one(
         args.gc,
         "--timer-slack-us",
         f"{getattr(args, 'timer_slack_us', 1.0):g}",
+        "--wait",
+        getattr(args, "wait", "block"),
+        "--spin-us",
+        f"{getattr(args, 'spin_us', 100.0):g}",
         *bus_cfg.as_args(),
     ]
     if args.no_load_estimate:
@@ -832,9 +850,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         sub = run_one(name, args, bus_cfg, scenario, out)
         result, pres, cres, plant, ctrl = load_run(sub, name, scenario)
         results.append(result)
+        timing = timing_section(plant, ctrl, pres, scenario, cres)
+        warning = host_warning(result.controller, timing, args.mode)
+        if warning:
+            log(warning)
         extras["controllers"][result.controller] = {
             "bus": bus_section(bus_cfg, pres, cres, scenario),
-            "timing": timing_section(plant, ctrl, pres, scenario, cres),
+            "timing": timing,
             "plant_counters": pres.get("counters", {}),
             "controller_counters": cres.get("counters", {}),
             "dir": str(sub),
@@ -883,6 +905,33 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Above this share of missed or slipped samples a realtime run is a statement about the host.
+HOST_WARNING_FRACTION = 0.01
+
+
+def host_warning(name: str, timing: dict[str, Any], mode: str) -> str:
+    """One line when the host did not hold the rate (missed or slipped > 1 % of samples), so that
+    nobody reads broken tracking as a control result; empty otherwise."""
+    if mode != "realtime" or not timing.get("samples"):
+        return ""
+    n = timing["samples"]
+    missed = timing["missed_samples"] / n
+    slips = timing.get("slips") or {}
+    slipped = (slips.get("total_ms", 0.0) * 1e-3 * timing["rate_hz"]) / n
+    if max(missed, slipped) <= HOST_WARNING_FRACTION:
+        return ""
+    rt = timing.get("round_trip_us", {})
+    p50, p99 = rt.get("p50"), rt.get("p99")
+    return (
+        f"hil run: WARNING {name}: this host did not hold {timing['rate_hz']:g} Hz: missed "
+        f"{timing['missed_samples']} of {n} samples ({missed * 100:.2f} %), slipped "
+        f"{slips.get('total_ms', 0.0):.1f} ms in {slips.get('count', 0)} stalls "
+        f"({slipped * 100:.2f} %), round trip p50/p99 "
+        f"{'-' if p50 is None else f'{p50:.0f}'}/{'-' if p99 is None else f'{p99:.0f}'} us: "
+        "tracking figures of this run reflect the host, not the controller (see hil jitter)"
+    )
+
+
 def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mode",
@@ -919,7 +968,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "--kill-plant-at", type=float, default=None, help="SIGKILL the emulator at this time"
     )
     add_catch_up_option(p)
-    add_rt_options(p, pin=("--plant-cpus", "--controller-cpus"))  # applied in both processes
+    add_wait_options(add_rt_options(p, pin=("--plant-cpus", "--controller-cpus")))  # both
     add_bus_options(p)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
+from typing import Any
 
 import numba
 
@@ -48,6 +49,18 @@ def configure() -> Path:
     path = cache_dir()
     numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]
     return path
+
+
+def direct(kernel: Any) -> Any:
+    """The compiled kernel's own entry point, without the dispatcher's per-call type resolution
+    (a few microseconds per call with many array arguments), once it has exactly one compiled
+    signature; else the dispatcher itself. Call it after a warm-up call with the loop's types:
+    the entry point can never trigger a compilation, it only takes those types."""
+    overloads = getattr(kernel, "overloads", None)
+    if not overloads or len(overloads) != 1:
+        return kernel
+    (compiled,) = overloads.values()
+    return getattr(compiled, "entry_point", kernel)
 
 
 CACHE_DIR = configure()

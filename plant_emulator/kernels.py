@@ -356,11 +356,32 @@ def advance_substeps(
     a4 = x[4] if n > 4 else 0.0
     half = 0.5 * h
     s = h / 6.0
-    da, db = disturbance(p, t0 + j0 * h)
-    for j in range(j0, j1):
-        t = t0 + j * h
-        ma, mb = disturbance(p, t + half)  # k2 and k3 share the midpoint
-        ea, eb = disturbance(p, t0 + (j + 1) * h)  # the end point is the next sub-step's start
+    # The disturbances on the half-step grid t0 + j0 h + i h/2 by rotation: 8 trigonometric
+    # calls per call instead of 4 per sub-step (results agree with direct evaluation to ~1e-15).
+    t_start = t0 + j0 * h
+    w1 = p[D1_OMEGA]
+    w2 = p[D2_OMEGA]
+    s1 = math.sin(w1 * t_start)
+    c1 = math.cos(w1 * t_start)
+    s2 = math.sin(w2 * t_start)
+    c2 = math.cos(w2 * t_start)
+    r1s = math.sin(w1 * half)
+    r1c = math.cos(w1 * half)
+    r2s = math.sin(w2 * half)
+    r2c = math.cos(w2 * half)
+    amp1 = p[D1_AMP]
+    amp2 = p[D2_AMP]
+    da = amp1 * s1
+    db = amp2 * s2
+    for _ in range(j0, j1):
+        s1, c1 = s1 * r1c + c1 * r1s, c1 * r1c - s1 * r1s
+        s2, c2 = s2 * r2c + c2 * r2s, c2 * r2c - s2 * r2s
+        ma = amp1 * s1  # k2 and k3 share the midpoint
+        mb = amp2 * s2
+        s1, c1 = s1 * r1c + c1 * r1s, c1 * r1c - s1 * r1s
+        s2, c2 = s2 * r2c + c2 * r2s, c2 * r2c - s2 * r2s
+        ea = amp1 * s1  # the end point is the next sub-step's start
+        eb = amp2 * s2
         k1 = rhs(model, da, db, a0, a1, a2, a3, a4, u1, u2, p)
         k2 = rhs(
             model,
