@@ -2,7 +2,7 @@
 
 Every bus instance binds its own datagram socket in a per-channel directory::
 
-    /tmp/hil-can-<uid>/<channel>/<pid>-<random>      (directories mode 0700)
+    /tmp/hil-can-<uid>/<channel>/<pid>-<random>      (directories mode 0700; HIL_LOCAL_DIR)
 
 and a frame sent by one node is one datagram to every other socket in that directory, so the
 channel behaves like a CAN bus: everybody else hears every frame, a node does not hear its own
@@ -13,47 +13,60 @@ directory keeps other local users out. Use it by configuration::
 
     can.Bus(interface="hil_local", channel="run-42")      # or CAN_INTERFACE=hil_local
 
-Why not ``udp_multicast``: on the reference VM (2 vCPUs) a 1 kHz ping-pong between two processes
-takes p50 ~295 us over python-can's udp_multicast (msgpack plus IP multicast loopback) and p50
-~68 us over a raw AF_UNIX socket; this bus adds a few microseconds of Python to the raw socket.
+Channel names: plain ones (``A-Z a-z 0-9 . _ -``, at most 48, starting with a letter or digit)
+are the directory name; any other (long, slashes, spaces) is hashed, so every name fits the
+108-byte ``sun_path``. Empty names and control characters are refused.
 
-Semantics and costs (measured on that VM with ``python -m hil.localbus``, frames of 8 bytes,
-one peer; syscalls are expensive on it, a bare ``sendto`` costs ~5 us):
+Semantics:
 
-* ``send``: ~7.5 us per frame and peer (one non-blocking ``sendto`` each, ~2 us of Python);
-  peer bookkeeping adds ~0.3 us (a clock read; every ``rescan_interval_s`` a ``stat`` of the
-  directory and, if it changed, a listing).
-* ``recv`` of a waiting frame: ~8.5 us (``recvmsg`` with the kernel time stamp, unpacking and
-  building the ``can.Message``); when nothing waits, the call blocks in ``select`` (microsecond
-  timeout resolution, unlike ``poll`` and socket timeouts which round up to milliseconds) and
-  never spins.
 * Sends never block on a slow or dead peer: ``MSG_DONTWAIT``; a peer whose queue is full loses
   that frame (``stats()["dropped_full"]``). A positive ``send(msg, timeout)`` waits up to
-  ``timeout`` seconds for room instead (python-can's meaning of the send timeout), then drops and
-  raises :class:`can.CanOperationError`; ``timeout=None`` (the default) never waits, on purpose,
-  where python-can's ``BusABC`` says it blocks: a loop must not stall on another node.
-* The receive queue of an AF_UNIX datagram socket holds ``net.unix.max_dgram_qlen`` + 1 datagrams
-  (11 with Linux's default of 10) whatever their size; a receiver that stalls for longer than that
-  many frames loses the newest ones (counted at the senders).
+  ``timeout`` seconds for room instead (python-can's meaning of the send timeout; the wait is
+  in the kernel, on a socket connected to that peer), then drops and raises
+  :class:`can.CanOperationError`; ``timeout=None`` (the default) never waits, on purpose, where
+  python-can's ``BusABC`` says it blocks: a loop must not stall on another node.
+* The receive queue of an AF_UNIX datagram socket holds ``net.unix.max_dgram_qlen`` + 1
+  datagrams (11 with Linux's default of 10), whatever their size: a receiver that stops reading
+  for longer than 11 frames loses the newest ones (counted at the senders). udp_multicast holds
+  ~256 small frames here (its receive buffer), and loses them silently.
 * A peer that died (its socket file is stale: ``ECONNREFUSED``) is dropped and its file removed;
-  a peer that shut down (``ENOENT``) is dropped.
-* Peers: the directory is scanned at start (after binding) and every node already there gets an
-  empty "join" datagram at once, so it knows the newcomer before its first frame; any unknown
-  sender seen by ``recv`` is added; ``send`` re-lists the directory when its mtime changed,
-  looked at no more often than every ``rescan_interval_s`` (default 0.05 s).
+  one that shut down (``ENOENT``) is dropped. Channel directories whose every node died are
+  removed by the next bus that starts (:func:`sweep_stale_channels`).
+* Peers: the directory is listed at start (after binding); the newcomer then writes a new
+  random token into the channel's 8-byte shared file ``.joins`` and sends an empty "join"
+  datagram to everybody. ``send`` compares the token with the one it saw last (a memory read)
+  and lists the directory again when it changed, so a node that joins late hears every frame
+  sent after it joined; any unknown sender seen by ``recv`` is added too, and every 64th send
+  looks at the directory's mtime at most every ``rescan_interval_s`` (a safety net).
+* ``recv`` waits in ``select`` (microsecond timeout resolution, unlike ``poll`` and socket
+  timeouts, which round up to whole milliseconds) and never spins; ``recv(0)`` only reads.
+  Receive filters are matched on the datagram's header before a ``can.Message`` is built
+  (``_apply_filters``), with ``BusABC``'s semantics; ``recv`` skips BusABC's generic wrapper.
+* ``fileno()`` is the socket (``can.Notifier`` can wait on it); ``state`` is always ACTIVE;
+  ``bitrate`` is accepted and reported as nominal (the bus is not rate limited).
 
-Wire format of one datagram: the header ``<BBBxId`` (16 bytes: version, flags, DLC, pad,
+Wire format of one datagram: the header ``<BBBxId`` (16 bytes: version 1, flags, DLC, pad,
 arbitration id, the sender's ``time.time()`` as float seconds) then the data bytes. Flags: 0x01
 extended id, 0x02 remote, 0x04 error frame, 0x08 FD, 0x10 bit-rate switch, 0x20 error state
 indicator, 0x80 control (join, no frame). A malformed datagram (other version, wrong length, bad
-DLC or id) is counted (``stats()["dropped_malformed"]``) and dropped, never raised.
+DLC or id, unknown flag) is counted (``stats()["dropped_malformed"]``) and dropped, never raised.
 
-Time stamps: ``Message.timestamp`` is the kernel's time stamp of the datagram (``SO_TIMESTAMPNS``,
-CLOCK_REALTIME, epoch seconds like every python-can interface). For AF_UNIX the kernel takes it
-when the datagram is queued at the receiver, i.e. the instant the frame "arrived on the bus" for
-this node, independent of when the application reads it; it costs ~0.5 us per frame. Where the
-kernel gives no stamp (checked once at start with a socket pair) the sender's ``time.time()`` from
-the header is used; ``timestamp_source`` says which.
+Time stamps: ``Message.timestamp`` is the sender's ``time.time()`` from the header (epoch
+seconds, like every python-can interface; one clock on one host). The kernel does stamp AF_UNIX
+datagrams here (``SO_TIMESTAMPNS`` works, checked with a socket pair), but it takes the stamp
+while *queueing* the datagram, inside the sender's ``sendto``: measured 4-13 us (p50 6) after
+the sender's stamp, and unchanged when the receiver reads 50 ms later. So it is the same instant
+(when the frame went on the bus), and it costs ~2-3 us more per received frame (ancillary data
+parsing); ``kernel_timestamps=True`` asks for it anyway. ``timestamp_source`` says which.
+
+Costs (``python -m hil.localbus``, 8-byte frames, one peer, hot loop, on the 2-vCPU VM where a
+bare ``sendto`` costs ~5 us): ``send`` ~5.5-8 us per frame (bare sendto 4.6-5.1), ``recv`` of a
+waiting frame ~5.4-8.7 us (bare recvfrom 2.3-2.8; with kernel stamps +1.5-3.5). In a real
+1 kHz ping-pong each process sleeps between frames and its caches go cold: then the same Python
+costs 5-10x more (measured in the echo of a ping-pong: ``struct.unpack_from`` 5.6 us vs 0.5 hot,
+building the ``can.Message`` 9 us vs 1.1), which is why the floor round trip over this bus is
+~50 us above bare AF_UNIX sockets (see benchmarks/bench_bus.py) although the hot overhead is a
+few microseconds per frame.
 """
 
 from __future__ import annotations
@@ -689,9 +702,64 @@ class LocalBus(BusABC):
         """A frame, or None after ``timeout`` seconds (None: wait for ever; 0: do not wait).
 
         Same contract as ``BusABC.recv``; the filters are applied below (``_apply_filters``),
-        so the generic wrapper with its clock reads and filter loop is skipped.
+        so the generic wrapper with its clock reads and filter loop is skipped. The common case
+        (a classic data frame, no filters, sender stamps) is handled here in one function: in a
+        loop that sleeps between frames every extra call is a cold cache miss or more.
         """
-        return self._recv_internal(timeout)[0]
+        if self._anc_size or self._fast_filters is not None or self._closed:
+            return self._recv_internal(timeout)[0]
+        start = 0.0
+        if timeout is None:
+            select.select(self._rlist, [], [])
+        elif timeout > 0:
+            start = time.monotonic()
+            if not select.select(self._rlist, [], [], timeout)[0]:
+                return None
+        raw: bytes | None
+        try:
+            raw, addr = self._recvfrom(MAX_DATAGRAM + 1, MSG_DONTWAIT)
+        except BlockingIOError:
+            if timeout is not None and timeout <= 0:
+                return None
+            raw = None  # woken for nothing (another thread read it): the general path waits on
+        except OSError as exc:
+            raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
+        if raw is not None and len(raw) >= HEADER_SIZE:
+            version, fl, dlc, arb, ts = HEADER.unpack_from(raw)
+            if (
+                version == VERSION
+                and fl <= F_EXTENDED
+                and len(raw) - HEADER_SIZE == dlc <= 8
+                and arb <= (0x1FFFFFFF if fl else 0x7FF)
+            ):
+                if addr not in self._peer_set and addr and isinstance(addr, str):
+                    self._add_peer(addr)
+                self.frames_received += 1
+                return Message(
+                    ts,
+                    arb,
+                    fl == F_EXTENDED,
+                    False,
+                    False,
+                    self.channel,
+                    dlc,
+                    bytearray(raw[HEADER_SIZE:]),
+                    False,
+                    addr != self.path,
+                    False,
+                    False,
+                )
+        if raw is not None:  # anything else: the general decoder (counts, joins, remote/FD)
+            if addr not in self._peer_set and addr and isinstance(addr, str):
+                self._add_peer(addr)
+            msg = self._decode(raw, None, addr)
+            if msg is not None:
+                self.frames_received += 1
+                return msg
+        if timeout is None:
+            return self._recv_internal(None)[0]
+        left = timeout - (time.monotonic() - start) if timeout > 0 else 0.0
+        return self._recv_internal(max(left, 0.0))[0]
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         """One frame: wait in ``select`` (if ``timeout`` is not 0) then a non-blocking read.
@@ -828,57 +896,80 @@ class LocalBus(BusABC):
         return configs
 
 
-def _bench(frames: int = 20000) -> None:
-    """Per-frame cost of send and recv on one host (two buses in this process)."""
+def _bench(frames: int = 20000, repeats: int = 7) -> dict[str, float]:
+    """Per-frame cost (us, best of ``repeats``) of send and recv, hot, in one process.
+
+    ``python -m hil.localbus``. Frames of 8 bytes, one peer; the raw figures are the bare
+    syscalls on the same sockets, so the difference is this module's Python.
+    """
     channel = f"bench-{os.getpid()}-{secrets.token_hex(3)}"
-    a = LocalBus(channel)
-    b = LocalBus(channel)
+    tx = LocalBus(channel)
+    rx = LocalBus(channel)
+    rx_ts = LocalBus(f"{channel}-ts", kernel_timestamps=True)
+    tx_ts = LocalBus(f"{channel}-ts")
     msg = Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False)
-    raw_a = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    datagram = HEADER.pack(VERSION, 0, 8, 0x123, time.time()) + bytes(8)
+    assert rx._sock is not None
+    raw_recvfrom = rx._sock.recvfrom
+    raw_sendto = tx._sendto
+    batch = 10  # the receive queue holds 11
+
+    def timed(setup: Callable[[], object], measured: Callable[[], object]) -> float:
+        best = float("inf")
+        for _ in range(repeats):
+            total = 0
+            for _ in range(frames // batch):
+                for _ in range(batch):
+                    setup()
+                t0 = time.perf_counter_ns()
+                for _ in range(batch):
+                    measured()
+                total += time.perf_counter_ns() - t0
+            best = min(best, total / (frames // batch * batch) / 1e3)
+        return best
+
+    def send_then_drain() -> float:
+        best = float("inf")
+        for _ in range(repeats):
+            total = 0
+            for _ in range(frames // batch):
+                t0 = time.perf_counter_ns()
+                for _ in range(batch):
+                    tx.send(msg)
+                total += time.perf_counter_ns() - t0
+                for _ in range(batch):
+                    rx.recv(0)
+            best = min(best, total / (frames // batch * batch) / 1e3)
+        return best
+
+    def raw_send_then_drain() -> float:
+        best = float("inf")
+        for _ in range(repeats):
+            total = 0
+            for _ in range(frames // batch):
+                t0 = time.perf_counter_ns()
+                for _ in range(batch):
+                    raw_sendto(datagram, MSG_DONTWAIT, rx.path)
+                total += time.perf_counter_ns() - t0
+                for _ in range(batch):
+                    raw_recvfrom(128, MSG_DONTWAIT)
+            best = min(best, total / (frames // batch * batch) / 1e3)
+        return best
+
     try:
-        for label in ("send", "recv", "raw sendto", "raw recvmsg"):
-            best = float("inf")
-            for _ in range(5):
-                t_total = 0
-                for _ in range(frames // 10):
-                    if label == "send":
-                        t0 = time.perf_counter_ns()
-                        for _ in range(10):
-                            a.send(msg)
-                        t_total += time.perf_counter_ns() - t0
-                        for _ in range(10):
-                            b.recv(0)
-                    elif label == "recv":
-                        for _ in range(10):
-                            a.send(msg)
-                        t0 = time.perf_counter_ns()
-                        for _ in range(10):
-                            b.recv(0)
-                        t_total += time.perf_counter_ns() - t0
-                    elif label == "raw sendto":
-                        d = bytes(24)
-                        t0 = time.perf_counter_ns()
-                        for _ in range(10):
-                            raw_a.sendto(d, MSG_DONTWAIT, b.path)
-                        t_total += time.perf_counter_ns() - t0
-                        for _ in range(10):
-                            b.recv(0)
-                    else:
-                        for _ in range(10):
-                            a.send(msg)
-                        assert b._sock is not None
-                        t0 = time.perf_counter_ns()
-                        for _ in range(10):
-                            b._sock.recvmsg(MAX_DATAGRAM + 1, b._anc_size, MSG_DONTWAIT)
-                        t_total += time.perf_counter_ns() - t0
-                best = min(best, t_total / frames / 1e3)
-            print(f"{label:<12} {best:6.2f} us/frame (best of 5 x {frames})")
-        print("stats", b.stats())
+        out = {
+            "send_us": send_then_drain(),
+            "raw_sendto_us": raw_send_then_drain(),
+            "recv_us": timed(lambda: tx.send(msg), lambda: rx.recv(0)),
+            "recv_kernel_ts_us": timed(lambda: tx_ts.send(msg), lambda: rx_ts.recv(0)),
+            "raw_recvfrom_us": timed(lambda: tx.send(msg), lambda: raw_recvfrom(128, MSG_DONTWAIT)),
+        }
     finally:
-        raw_a.close()
-        a.shutdown()
-        b.shutdown()
+        for bus in (tx, rx, rx_ts, tx_ts):
+            bus.shutdown()
+    return out
 
 
 if __name__ == "__main__":
-    _bench()
+    for name, value in _bench().items():
+        print(f"{name:<20}{value:6.2f} us/frame")
