@@ -6,7 +6,6 @@ its time series and its energy integrals, wherever they came from.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -246,11 +245,10 @@ def write_timeseries(directory: Path, results: Sequence[SimResult]) -> list[Path
     for r in results:
         path = directory / f"timeseries_{r.controller}.csv"
         names = list(r.series)
-        columns = [r.series[n] for n in names]
+        table = np.column_stack([np.asarray(r.series[n], dtype=float) for n in names])
         with path.open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(names)
-            for i in range(len(columns[0])):
-                w.writerow([f"{col[i]:.9g}" for col in columns])
+            fh.write(",".join(names) + "\n")
+            # one format string per row, '%.9g' per cell as before ('nan' stays 'nan')
+            np.savetxt(fh, table, fmt="%.9g", delimiter=",")
         paths.append(path)
     return paths

@@ -205,7 +205,7 @@ def add_wait_options(g: Any) -> None:
 def options_from_args(args: Any) -> RealtimeOptions:
     return RealtimeOptions(
         fifo_priority=args.rt_priority,
-        cpus=parse_cpus(args.cpus),
+        cpus=parse_cpus(getattr(args, "cpus", None)),
         lock_memory=args.mlock,
         gc_mode=args.gc,
         timer_slack_ns=round(getattr(args, "timer_slack_us", 1.0) * 1000),

@@ -1,0 +1,128 @@
+"""The compiled hot path: same results as the pure-Python source it compiles, and the same
+figures as before it was compiled.
+
+* ``NUMBA_DISABLE_JIT=1`` runs the very same source as plain Python; a 1 s scenario of every
+  controller must agree with the compiled run to 1e-9 (relative to each signal's range).
+* The figures of the README's table and of ``tests/test_paper.py`` were measured, before the hot
+  path was compiled, with the pure-Python implementation of commit 9df4d10 (``hil sim``, physical
+  plant, 1 kHz, 10 s; reduced plant at 10 kHz; ``--no-load-estimate``). They are regression
+  references of that implementation, not targets: the compiled code must reproduce them to 0.1 %.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller import CONTROLLER_NAMES
+from hil.report import controller_metrics
+from hil.sim import Scenario, simulate
+from plant_emulator.errors import InvalidInput
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# (max |e| mm, RMS e mm, supply kJ, drawn kJ) from the pure-Python implementation (9df4d10)
+BEFORE_COMPILING = {
+    ("physical", 1000.0, "pid"): (2.5989371224003475, 1.6133507873121367, 4.16666666666122, 9.687572397191172),
+    ("physical", 1000.0, "smc"): (0.7614575429664566, 0.25852852582230534, 4.16666666666122, 9.69221775597295),
+    ("physical", 1000.0, "ofc"): (0.02404887743377715, 0.003774984103765965, 4.16666666666122, 9.659852236833874),
+    ("physical", 1000.0, "ofdc"): (0.01355937926439399, 0.004777143058191125, 4.16666666666122, 9.659384210481587),
+    ("physical", 1000.0, "ofdesc"): (0.009714686375311699, 0.004606366659875317, 2.208584034793798, 5.523324143309985),
+    ("reduced", 10000.0, "ofdc"): (0.0005697050670799841, 0.00019771031882909068, 4.16666666666122, 9.360215816462313),
+    ("reduced", 10000.0, "ofdesc"): (0.001973158976042999, 0.0003426091816601869, 1.9077647711910692, 5.010602317421318),
+}  # fmt: skip
+
+_CHILD = """
+import sys, numpy as np
+from hil.sim import Scenario, simulate
+out = {}
+for name in sys.argv[2].split(","):
+    r = simulate(name, Scenario(duration_s=1.0))
+    for key, v in r.series.items():
+        out[name + "/" + key] = v
+    for key, v in r.energy_j.items():
+        out[name + "/E_" + key] = np.array([v])
+np.savez(sys.argv[1], **out)
+"""
+
+
+@pytest.mark.parametrize(("plant", "rate_hz", "name"), sorted(BEFORE_COMPILING))
+def test_figures_are_those_of_the_uncompiled_implementation(
+    plant: str, rate_hz: float, name: str
+) -> None:
+    m = controller_metrics(simulate(name, Scenario(plant_model=plant, rate_hz=rate_hz)))
+    max_e, rms_e, supply, drawn = BEFORE_COMPILING[(plant, rate_hz, name)]
+    assert m["max_abs_error_mm"] == pytest.approx(max_e, rel=1e-3)
+    assert m["rms_error_mm"] == pytest.approx(rms_e, rel=1e-3)
+    assert m["energy_kj"]["supply"] == pytest.approx(supply, rel=1e-3)
+    assert m["energy_kj"]["drawn"] == pytest.approx(drawn, rel=1e-3)
+
+
+def test_no_load_estimate_figure_is_unchanged() -> None:
+    from dataclasses import replace
+
+    from controller import ControllerConfig
+
+    base = ControllerConfig()
+    cfg = replace(base, supply=replace(base.supply, use_load_estimate=False))
+    m = controller_metrics(simulate("ofdesc", Scenario(), cfg))
+    assert m["max_abs_error_mm"] == pytest.approx(0.009645409663888715, rel=1e-3)
+    assert m["energy_kj"]["supply"] == pytest.approx(1.90967533761073, rel=1e-3)
+
+
+def test_the_same_source_without_jit_gives_the_same_run(tmp_path: Path) -> None:
+    path = tmp_path / "nojit.npz"
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+    subprocess.run(
+        [sys.executable, "-c", _CHILD, str(path), ",".join(CONTROLLER_NAMES)],
+        check=True,
+        env=env,
+        cwd=ROOT,
+        timeout=600,
+    )
+    plain = np.load(path)
+    compared = 0
+    for name in CONTROLLER_NAMES:
+        r = simulate(name, Scenario(duration_s=1.0))
+        for key, v in r.series.items():
+            ref = plain[f"{name}/{key}"]
+            assert np.array_equal(np.isnan(ref), np.isnan(v)), (name, key)
+            if np.all(np.isnan(ref)):
+                continue
+            scale = max(float(np.nanmax(np.abs(ref))), 1e-300)
+            assert float(np.nanmax(np.abs(v - ref))) <= 1e-9 * scale, (name, key)
+            compared += 1
+        for key, v in r.energy_j.items():
+            ref_e = float(plain[f"{name}/E_{key}"][0])
+            if np.isfinite(ref_e):
+                assert v == pytest.approx(ref_e, rel=1e-9, abs=1e-12), (name, key)
+    assert compared > 5 * 15  # every controller, every signal
+
+
+def test_a_diverging_measurement_is_refused_in_the_compiled_loop() -> None:
+    """The compiled loop stops at a non-finite measurement, as the Python step would."""
+    from plant_emulator import PlantParams
+
+    broken = PlantParams(mass_kg=1e-30)  # absurd but valid: the plant blows up at once
+    with pytest.raises(InvalidInput, match="non-finite"):
+        simulate("ofdc", Scenario(duration_s=0.2, plant=broken))
+
+
+def test_numba_cache_directory_follows_the_source(tmp_path: Path) -> None:
+    """The cache key changes when any compiled source changes (numba alone would not see a
+    callee's change from a caller's cache)."""
+    code = (
+        "import json, plant_emulator.jit as j; "
+        "print(json.dumps([j.source_hash(), str(j.CACHE_DIR)]))"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, check=True
+    )
+    digest, directory = json.loads(out.stdout)
+    assert directory == str(tmp_path / digest)
+    assert len(digest) == 16
