@@ -8,11 +8,12 @@ SocketCAN and the interface exists, otherwise ``hil_local`` (:mod:`hil.localbus`
 the run's own; the choice and its reason are reported.
 
 ``hil_local`` is host-local by construction (AF_UNIX sockets in a private directory: no other
-host can reach it) and fast (1 kHz ping-pong between two processes p50 ~70 us on the reference
-VM). ``udp_multicast`` (``--interface udp_multicast``) also works across processes, but it is IP
-multicast: any host on the LAN can join the group and hear or inject frames, and it is ~4x slower
-(p50 ~295 us). That is why ``hil_local`` is the default and ``udp_multicast`` is opt-in; chosen
-explicitly it still gets a port of the run's own.
+host can reach it) and fast: the 1 kHz two-process ping-pong of :mod:`hil.floor` takes p50
+~150 us over it on the 2-vCPU reference VM, against ~375 us over ``udp_multicast`` (and ~105 us
+over bare AF_UNIX sockets; ``benchmarks/bench_bus.py``). ``udp_multicast``
+(``--interface udp_multicast``) also works across processes, but it is IP multicast: any host on
+the LAN can join the group and hear or inject frames. That is why ``hil_local`` is the default
+and ``udp_multicast`` is opt-in; chosen explicitly it still gets a port of the run's own.
 """
 
 from __future__ import annotations

@@ -17,6 +17,15 @@ measurement nor gets its own scheduling, affinity or garbage collector changed.
 Besides python-can interfaces, ``--interface raw_unix`` (AF_UNIX datagram sockets) and
 ``raw_udp`` (loopback UDP) measure bare sockets without python-can: the transport's own floor.
 
+What was measured on the 2-vCPU reference VM (benchmarks/bench_bus.py, 20 s per case, two
+repeats, 2026-12-15): round trip p50 bare AF_UNIX 104-108 us, hil_local 147-158 us,
+udp_multicast 375-379 us. Waiting in ``select`` on the bus's fileno instead of a blocking
+``recv`` makes no difference (146-160 us); busy polling halves the round trip (78-92 us) but
+burns both CPUs and its tail depends on whoever else needs one (p99.9 0.3-1.1 ms, and ~7 ms p99
+in a run on a busier host), so blocking is the default. Spinning the last 100 us before each
+deadline halves the send lateness (p50 ~40 us instead of ~80, the sleep's own wake-up) but
+hardly changes the round trip (142-147 us): ``spin_us`` defaults to 0.
+
     python -m hil.floor measure --interface hil_local --duration-s 5
 """
 
@@ -26,7 +35,6 @@ import argparse
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import secrets
 import select
@@ -43,7 +51,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from hil.bus import BusConfig, add_bus_options, parse_bus_kwargs, resolve_bus_config
-from hil.errors import BusError, ParameterError, PeerTimeout
+from hil.errors import BusError, HilError, ParameterError, PeerTimeout
 from hil.rt import RealtimeOptions, add_rt_options, apply_realtime, options_from_args
 
 READY = "HIL-FLOOR-READY"
@@ -356,11 +364,16 @@ def _wait_line(proc: subprocess.Popen[str], prefix: str, timeout_s: float, what:
         if line.startswith(prefix):
             return line[len(prefix) :].strip()
         if not ready or line == "":
+            if line == "" and ready:  # end of its output: it is exiting
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(5.0)
             err = ""
             if proc.poll() is not None and proc.stderr is not None:
-                err = proc.stderr.read()[-2000:]
-            state = f"exited with {proc.returncode}" if proc.poll() is not None else "no answer"
-            raise BusError(f"floor {what} process: {state} within {timeout_s:g} s. {err}".strip())
+                err = proc.stderr.read()[-2000:].strip()
+                state = f"exited with {proc.returncode}"
+            else:
+                state = f"no {prefix} line within {timeout_s:g} s"
+            raise BusError(f"floor {what} process: {state}. {err}".strip())
 
 
 def _stop(proc: subprocess.Popen[str] | None) -> None:
@@ -456,12 +469,14 @@ def measure_floor(
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m hil.floor",
-        description=__doc__.split("\n\n")[0]
-        + " Roles: 'measure' (both processes, prints the figures), "
-        "'echo' and 'send' (the two children; run by measure).",
-        epilog="The figures: round_trip_us (send to answer received, in the sender), "
-        "missed_samples (no answer before the next deadline), send_lateness_us (send time "
-        "after its deadline: the sleep's own jitter).",
+        description=(__doc__ or "")
+        + "\nRoles: 'measure' runs both processes and prints the figures (one line, then the "
+        "JSON); 'echo' and 'send' are the two children that measure starts.",
+        epilog="Figures: round_trip_us (ping sent to answer received, in the sender, every "
+        "answer), missed_samples (no answer before the next deadline), skipped_periods "
+        "(deadlines the sender overslept), send_lateness_us (send time after its deadline: "
+        "the sleep's own jitter).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("role", choices=("measure", "echo", "send"), help="what this process does")
     add_bus_options(p)
@@ -491,7 +506,11 @@ def _parser() -> argparse.ArgumentParser:
 def _child_main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     opts = options_from_args(args)
-    transport, interface, channel = open_transport(args, args.role)
+    try:
+        transport, interface, channel = open_transport(args, args.role)
+    except (HilError, OSError) as exc:
+        print(f"hil.floor {args.role}: cannot open the bus: {exc}", file=sys.stderr)
+        return 2
     try:
         report = apply_realtime(opts).as_dict()
         if args.role == "echo":
@@ -544,6 +563,10 @@ def main(argv: list[str] | None = None) -> int:
         warmup_s=args.warmup_s,
     )
     r = res["round_trip_us"]
+    if not r["count"]:
+        print(f"{res['interface']} {res['channel']}: no answer at all", file=sys.stderr)
+        print(json.dumps(res, indent=2))
+        return 1
     print(
         f"{res['interface']} {res['channel']} wait={res['wait_strategy']}: {res['samples']} "
         f"samples, missed {res['missed_samples']} ({res['missed_pct']:.2f} %), round trip us "
@@ -551,7 +574,7 @@ def main(argv: list[str] | None = None) -> int:
         f"max {r['max']:.1f}"
     )
     print(json.dumps(res, indent=2))
-    return 0 if not math.isnan(r["p50"] or math.nan) else 1
+    return 0
 
 
 if __name__ == "__main__":

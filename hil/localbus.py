@@ -43,7 +43,8 @@ Semantics:
   Receive filters are matched on the datagram's header before a ``can.Message`` is built
   (``_apply_filters``), with ``BusABC``'s semantics; ``recv`` skips BusABC's generic wrapper.
 * ``fileno()`` is the socket (``can.Notifier`` can wait on it); ``state`` is always ACTIVE;
-  ``bitrate`` is accepted and reported as nominal (the bus is not rate limited).
+  ``bitrate`` is accepted and reported as nominal (the bus is not rate limited). One bus object
+  is meant for one thread, like most python-can buses (``can.ThreadSafeBus`` wraps it).
 
 Wire format of one datagram: the header ``<BBBxId`` (16 bytes: version 1, flags, DLC, pad,
 arbitration id, the sender's ``time.time()`` as float seconds) then the data bytes. Flags: 0x01
@@ -65,8 +66,10 @@ waiting frame ~5.4-8.7 us (bare recvfrom 2.3-2.8; with kernel stamps +1.5-3.5). 
 1 kHz ping-pong each process sleeps between frames and its caches go cold: then the same Python
 costs 5-10x more (measured in the echo of a ping-pong: ``struct.unpack_from`` 5.6 us vs 0.5 hot,
 building the ``can.Message`` 9 us vs 1.1), which is why the floor round trip over this bus is
-~50 us above bare AF_UNIX sockets (see benchmarks/bench_bus.py) although the hot overhead is a
-few microseconds per frame.
+~45 us above bare AF_UNIX sockets (p50 147-158 us against 104-108 us, benchmarks/bench_bus.py;
+udp_multicast 375-379 us) although the hot overhead is a few microseconds per frame. The two
+ends of a ping-pong run one after the other on one vCPU (pinning them to two CPUs is slower
+here: cross-CPU wake-ups cost more), so every microsecond of either side is on the path.
 """
 
 from __future__ import annotations

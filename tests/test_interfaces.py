@@ -402,7 +402,9 @@ def test_hil_local_is_registered_with_python_can(channel: str) -> None:
         st = Path(bus.path).parent.stat()
         assert st.st_mode & 0o777 == 0o700
         assert len(os.fsencode(bus.path)) <= localbus.SUN_PATH_MAX
-        assert bus.timestamp_source in ("kernel SO_TIMESTAMPNS", "sender time.time()")
+        assert bus.timestamp_source == "sender time.time()"
+        found = can.detect_available_configs(interfaces=["hil_local"])
+        assert {"interface": "hil_local", "channel": channel} in found
     finally:
         bus.shutdown()
     assert not Path(bus.path).exists()
@@ -609,3 +611,12 @@ def test_floor_without_an_echo_is_a_clear_error_not_a_hang(channel: str) -> None
         assert time.monotonic() - t0 < 2.0
     finally:
         t.close()
+
+
+def test_floor_with_an_unusable_bus_fails_clearly_and_leaves_no_process() -> None:
+    from hil.bus import BusConfig
+    from hil.errors import BusError
+    from hil.floor import measure_floor
+
+    with pytest.raises(BusError, match="floor echo process: exited"):
+        measure_floor(BusConfig("warp-drive", "x"), duration_s=0.1)
