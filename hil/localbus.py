@@ -61,8 +61,9 @@ the sender's stamp, and unchanged when the receiver reads 50 ms later. So it is 
 parsing); ``kernel_timestamps=True`` asks for it anyway. ``timestamp_source`` says which.
 
 Costs (``python -m hil.localbus``, 8-byte frames, one peer, hot loop, on the 2-vCPU VM where a
-bare ``sendto`` costs ~5 us): ``send`` ~5.5-8 us per frame (bare sendto 4.6-5.1), ``recv`` of a
-waiting frame ~5.4-8.7 us (bare recvfrom 2.3-2.8; with kernel stamps +1.5-3.5). In a real
+bare ``sendto`` costs ~3.5-5 us; ranges over 6 runs): ``send`` 5.4-8.1 us per frame (bare
+sendto 3.4-5.3), ``recv`` of a waiting frame 5.4-8.7 us (bare recvfrom 2.3-3.5; with kernel
+stamps +1.5-3.5 us). In a real
 1 kHz ping-pong each process sleeps between frames and its caches go cold: then the same Python
 costs 5-10x more (measured in the echo of a ping-pong: ``struct.unpack_from`` 5.6 us vs 0.5 hot,
 building the ``can.Message`` 9 us vs 1.1), which is why the floor round trip over this bus is
