@@ -82,7 +82,12 @@ class Transport(Protocol):
 
 
 class CanTransport:
-    """Over a python-can bus; ``wait`` is how a receive with a timeout waits."""
+    """Over a python-can bus; ``wait`` is how a receive with a timeout waits.
+
+    It moves frames the way the loop's I/O layer (:class:`hil.io.BusPort`) does: through
+    python-can ``Message`` objects, or through the interface's frame API where it has one
+    (``hil_local``'s ``send_frame``/``recv_frame``), so that the floor and the loop pay the
+    same per-frame cost."""
 
     def __init__(self, bus: Any, wait: str, tx_id: int, rx_id: int) -> None:
         import can
@@ -90,33 +95,42 @@ class CanTransport:
         self.bus = bus
         self.wait = wait
         self.rx_id = rx_id
+        self.tx_id = tx_id
         self._msg = can.Message(arbitration_id=tx_id, is_extended_id=False, data=bytes(8))
         self._fd = bus.fileno() if wait == "select" else -1
+        self._send_frame = getattr(bus, "send_frame", None)
+        recv_frame = getattr(bus, "recv_frame", None)
+        self._recv = recv_frame if recv_frame is not None else bus.recv
 
     def send(self, seq: int) -> None:
+        if self._send_frame is not None:
+            self._send_frame(self.tx_id, seq.to_bytes(8, "little"), False)
+            return
         self._msg.data = bytearray(seq.to_bytes(8, "little"))
         self.bus.send(self._msg)
 
     def recv(self, timeout_s: float) -> int | None:
         deadline = time.perf_counter() + max(timeout_s, 0.0)
+        recv = self._recv
         while True:
             if self.wait == "blocking":
-                msg = self.bus.recv(max(deadline - time.perf_counter(), 0.0))
+                got = recv(max(deadline - time.perf_counter(), 0.0))
             elif self.wait == "select":
                 left = deadline - time.perf_counter()
                 if left > 0:
                     select.select([self._fd], [], [], left)
-                msg = self.bus.recv(0.0)
+                got = recv(0.0)
             else:  # busy: poll without blocking until the deadline
-                msg = self.bus.recv(0.0)
-                while msg is None and time.perf_counter() < deadline:
-                    msg = self.bus.recv(0.0)
-            if msg is None:
+                got = recv(0.0)
+                while got is None and time.perf_counter() < deadline:
+                    got = recv(0.0)
+            if got is None:
                 if time.perf_counter() >= deadline:
                     return None
                 continue
-            if msg.arbitration_id == self.rx_id and len(msg.data) == 8:
-                return int.from_bytes(msg.data, "little")
+            arb, data = (got[0], got[1]) if type(got) is tuple else (got.arbitration_id, got.data)
+            if arb == self.rx_id and len(data) == 8:
+                return int.from_bytes(data, "little")
             # anything else (an interface echoing our own frames back): ignore, wait on
 
     def close(self) -> None:

@@ -58,6 +58,9 @@ class BusPort:
         drop_own_echo: bool | None = None,
     ) -> None:
         self.bus = bus
+        # interfaces with a frame API (hil_local) skip building python-can Messages
+        self._send_frame = getattr(bus, "send_frame", None)
+        self._recv_frame = getattr(bus, "recv_frame", None)
         self.wire_bitrate = wire_bitrate
         self._now_ns = now_ns
         self._wait_until_ns = wait_until_ns or _spin_until(now_ns)
@@ -95,14 +98,18 @@ class BusPort:
         self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=64)
 
     def send(self, frame: Frame) -> None:
-        msg = can.Message(
-            arbitration_id=frame.arbitration_id,
-            data=frame.data,
-            is_extended_id=frame.is_extended_id,
-            check=False,
-        )
         try:
-            self.bus.send(msg)
+            if self._send_frame is not None:
+                self._send_frame(frame.arbitration_id, frame.data, frame.is_extended_id)
+            else:
+                self.bus.send(
+                    can.Message(
+                        arbitration_id=frame.arbitration_id,
+                        data=frame.data,
+                        is_extended_id=frame.is_extended_id,
+                        check=False,
+                    )
+                )
         except (can.CanError, OSError) as exc:
             self.counters.add("send_errors")
             self.log.event("send error", f"{type(exc).__name__}: {exc}")
@@ -180,7 +187,17 @@ class BusPort:
 
     def _recv_msg(self, timeout_s: float) -> tuple[Frame, float] | None:
         try:
-            msg = self.bus.recv(timeout=max(timeout_s, 0.0))
+            if self._recv_frame is not None:
+                got = self._recv_frame(max(timeout_s, 0.0))
+                if type(got) is tuple:
+                    self._recv_errors_in_row = 0
+                    frame = Frame(got[0], got[1], got[2])
+                    self.frames_rx += 1
+                    self._pending.append((time.monotonic_ns(), frame, True))
+                    return frame, got[3]
+                msg = got
+            else:
+                msg = self.bus.recv(timeout=max(timeout_s, 0.0))
         except (can.CanError, OSError, ValueError) as exc:
             # ValueError: a malformed datagram (udp_multicast unpacking); one is never fatal, a
             # bus that only fails is down (bus-off, interface removed, socket error)
@@ -243,6 +260,8 @@ class BusPort:
         """The deferred bookkeeping of the frames since the last call: counts per ID, exact
         stuffed bits, and the log file. Call it when nothing is urgent (after the command)."""
         pending, self._pending = self._pending, []
+        # the realtime-to-monotonic offset of receive stamps, kept current (NTP may slew)
+        self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
         writer = self._writer
         offset = self._epoch_offset
         for ts, f, is_rx in pending:

@@ -36,6 +36,7 @@ FIGURES = (
 TABLE_FIGURES = (
     *FIGURES,
     ("controller_handling_us", "controller frame in -> command out"),
+    ("plant_handling_us", "emulator interval step (around compute)"),
 )
 
 
@@ -53,6 +54,33 @@ def add_jitter_options(p: argparse.ArgumentParser) -> None:
         default=10.0,
         help="length of the floor measurement before the loop (default 10; 0: skip it)",
     )
+
+
+def combine_floors(floors: list[dict[str, Any]]) -> dict[str, Any]:
+    """One floor from the measurements before and after the loop (the host drifts within
+    minutes): samples and misses summed, round-trip percentiles averaged; each kept in
+    ``parts``."""
+    first = floors[0]
+    rt_keys = [k for k, v in first["round_trip_us"].items() if isinstance(v, int | float)]
+    combined = {
+        k: float(
+            np.mean(
+                [f["round_trip_us"][k] for f in floors if f["round_trip_us"].get(k) is not None]
+            )
+        )
+        for k in rt_keys
+    }
+    return {
+        "interface": first["interface"],
+        "channel": first["channel"],
+        "rate_hz": first["rate_hz"],
+        "duration_s": float(sum(f["duration_s"] for f in floors)),
+        "samples": int(sum(f["samples"] for f in floors)),
+        "missed_samples": int(sum(f["missed_samples"] for f in floors)),
+        "round_trip_us": combined,
+        "wait_strategy": first.get("wait_strategy"),
+        "parts": floors,
+    }
 
 
 def against_floor(loop: dict[str, Any], floor: dict[str, Any]) -> dict[str, Any]:
@@ -203,12 +231,14 @@ def cmd_jitter(args: argparse.Namespace) -> int:
     bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
     modes = {"off": [False], "on": [True], "both": [False, True]}[args.wire_model]
     floor: dict[str, Any] | None = None
-    if args.floor_duration_s > 0:
+    floors: list[dict[str, Any]] = []
+
+    def measure(when: str) -> None:
         log(
-            f"hil jitter: floor first: minimal ping-pong over {bus_cfg.describe()} at "
+            f"hil jitter: floor {when} the loop: minimal ping-pong over {bus_cfg.describe()} at "
             f"{scenario.rate_hz:g} Hz for {args.floor_duration_s:g} s"
         )
-        floor = measure_floor(
+        f = measure_floor(
             bus_cfg,
             rate_hz=scenario.rate_hz,
             duration_s=args.floor_duration_s,
@@ -216,11 +246,16 @@ def cmd_jitter(args: argparse.Namespace) -> int:
             echo_cpus=parse_cpus(args.controller_cpus) or None,
             sender_cpus=parse_cpus(args.plant_cpus) or None,
         )
-        fr = floor["round_trip_us"]
+        fr = f["round_trip_us"]
         log(
-            f"hil jitter: floor: round trip p50 {fr['p50']:.0f} us, p99 {fr['p99']:.0f} us, "
-            f"missed {floor['missed_samples']} of {floor['samples']}"
+            f"hil jitter: floor {when}: round trip p50 {fr['p50']:.0f} us, p99 {fr['p99']:.0f} us, "
+            f"missed {f['missed_samples']} of {f['samples']}"
         )
+        f["when"] = when
+        floors.append(f)
+
+    if args.floor_duration_s > 0:
+        measure("before")
     runs: dict[str, dict[str, Any]] = {}
     arrays: dict[str, dict[str, np.ndarray]] = {}
     for wire in modes:
@@ -249,10 +284,13 @@ def cmd_jitter(args: argparse.Namespace) -> int:
             "realtime_controller": cres.get("realtime"),
             "machine": pres.get("machine"),
         }
-        if floor is not None:
-            t["against_floor"] = against_floor(t, floor)
         runs[label] = t
         arrays[label] = _per_sample(plant, ctrl, scenario.rate_hz)
+    if args.floor_duration_s > 0:
+        measure("after")
+        floor = combine_floors(floors)
+        for t in runs.values():
+            t["against_floor"] = against_floor(t, floor)
     doc = {**next(iter(runs.values())), "floor": floor, "runs": runs}
     (out / "timing.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     plot(runs, arrays, out / "timing.png")

@@ -771,6 +771,18 @@ class LocalBus(BusABC):
         Waiting first saves a failed read (and its exception) in the common case of a loop
         that waits for a frame that has not come yet; ``timeout=0`` only reads.
         """
+        while True:
+            got = self._next_datagram(timeout)
+            if got is None:
+                return None, True
+            raw, anc, addr, timeout = got
+            msg = self._decode(raw, anc, addr)
+            if msg is not None:
+                self.frames_received += 1
+                return msg, True
+
+    def _next_datagram(self, timeout: float | None) -> tuple[bytes, Any, Any, float | None] | None:
+        """The next datagram (raw, ancillary data, sender, the timeout left), or None."""
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
         rlist = self._rlist
@@ -780,7 +792,7 @@ class LocalBus(BusABC):
             if wait is None:
                 select.select(rlist, [], [])
             elif wait > 0 and not select.select(rlist, [], [], wait)[0]:
-                return None, True
+                return None
             try:
                 if self._anc_size:
                     raw, anc, _, addr = self._recvmsg(
@@ -791,18 +803,96 @@ class LocalBus(BusABC):
                     anc = None
             except BlockingIOError:
                 if wait is not None and wait <= 0:
-                    return None, True
+                    return None
             except OSError as exc:
                 raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
             else:
                 if addr not in self._peer_set and addr and isinstance(addr, str):
                     self._add_peer(addr)
-                msg = self._decode(raw, anc, addr)
-                if msg is not None:
-                    self.frames_received += 1
-                    return msg, True
+                if deadline is not None:
+                    wait = max(deadline - time.monotonic(), 0.0)
+                return raw, anc, addr, wait
             if deadline is not None:
                 wait = max(deadline - time.monotonic(), 0.0)
+
+    # ------------------------------------------------------------------ frame API (no Message)
+    def send_frame(self, arbitration_id: int, data: bytes, is_extended_id: bool = False) -> None:
+        """Send a classic data frame without a python-can ``Message`` (the I/O layer's hot
+        path: building a Message costs microseconds on a cold cache). Same semantics and
+        errors as :meth:`send`."""
+        if self._closed:
+            raise can.CanOperationError("hil_local bus is shut down")
+        if self._joins[:8] != self._joins_seen:
+            self._rescan()
+        elif not self.frames_sent & 63 and time.monotonic() >= self._next_scan:
+            self._maybe_rescan()
+        if is_extended_id:
+            if not 0 <= arbitration_id <= 0x1FFFFFFF:
+                raise can.CanOperationError(
+                    f"29-bit arbitration id 0x{arbitration_id:X} out of range"
+                )
+            flags = F_EXTENDED
+        else:
+            if not 0 <= arbitration_id <= 0x7FF:
+                raise can.CanOperationError(
+                    f"11-bit arbitration id 0x{arbitration_id:X} out of range"
+                )
+            flags = 0
+        if len(data) > 8:
+            raise can.CanOperationError(f"classic CAN frame with {len(data)} bytes (max 8)")
+        datagram = HEADER.pack(VERSION, flags, len(data), arbitration_id, time.time()) + data
+        sendto = self._sendto
+        full: list[str] | None = None
+        for peer in self._peers:
+            try:
+                sendto(datagram, MSG_DONTWAIT, peer)
+            except BlockingIOError:
+                full = [*full, peer] if full else [peer]
+            except OSError as exc:
+                self._peer_failed(peer, exc)
+        if self.receive_own_messages:
+            try:
+                sendto(datagram, MSG_DONTWAIT, self.path)
+            except BlockingIOError:
+                full = [*full, self.path] if full else [self.path]
+        self.frames_sent += 1
+        if full:
+            self._full(datagram, full, None)
+
+    def recv_frame(self, timeout: float | None) -> tuple[int, bytes, bool, float] | Message | None:
+        """The next frame without building a ``Message`` for the common case: a classic data
+        frame comes as (arbitration_id, data, is_extended_id, timestamp); a remote, error or FD
+        frame as a ``Message``; None on timeout. Filters apply as in :meth:`recv`."""
+        while True:
+            got = self._next_datagram(timeout)
+            if got is None:
+                return None
+            raw, anc, addr, timeout = got
+            size = len(raw)
+            if HEADER_SIZE <= size <= HEADER_SIZE + 8 and not anc:
+                version, fl, dlc, arb, ts = HEADER.unpack_from(raw)
+                if (
+                    version == VERSION
+                    and fl <= F_EXTENDED
+                    and size - HEADER_SIZE == dlc
+                    and arb <= (0x1FFFFFFF if fl else 0x7FF)
+                ):
+                    ext = fl == F_EXTENDED
+                    filters = self._fast_filters
+                    if filters is not None:
+                        for can_id, mask, kind in filters:
+                            if (can_id ^ arb) & mask == 0 and (not kind or kind == 1 + ext):
+                                break
+                        else:
+                            continue
+                    self.frames_received += 1
+                    return arb, raw[HEADER_SIZE:], ext, ts
+            msg = self._decode(raw, anc, addr)  # the rare kinds, the kernel stamps, the malformed
+            if msg is not None:
+                self.frames_received += 1
+                if not (msg.is_remote_frame or msg.is_error_frame or msg.is_fd):
+                    return msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.timestamp
+                return msg
 
     def _decode(self, raw: bytes, anc: list[Any] | None, addr: Any) -> Message | None:
         """The message in a datagram; None (counted) for a control, malformed or filtered one."""

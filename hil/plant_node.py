@@ -56,6 +56,7 @@ from hil.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, 
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import ParameterError
 from plant_emulator.hydraulics import params_array
+from plant_emulator.jit import direct
 from plant_emulator.model import N_POWER, POWER_INDEX
 
 __all__ = ["Counters", "PlantEmulator", "PlantRunSettings", "ValveSafety", "run_plant"]
@@ -114,6 +115,11 @@ class PlantEmulator:
         self.kinetic0 = 0.5 * self.params.mass_kg * float(self.x[1]) ** 2
         self.energy = np.zeros(N_POWER)
         self._pp = params_array(self.params)
+        self._interval = plant_kernels.advance_interval
+        self._interval2 = plant_kernels.advance_interval2
+        self._seg_bounds = np.zeros(8, dtype=np.int64)  # command segments of one interval
+        self._seg_u1 = np.zeros(8)
+        self._seg_u2 = np.zeros(8)
         self.k = 0
         self.safe_output = (0.0, self.params.u2_min_v)  # spool centred, PRV at minimum
         self.applied: tuple[float, float] = self.safe_output  # what the valves do now (u1, u2)
@@ -143,7 +149,8 @@ class PlantEmulator:
         self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
         self.sensor_tx_ns = np.zeros(self.n, dtype=np.int64)  # 0: never sent (skipped)
         self.deadline_ns = np.zeros(self.n, dtype=np.int64)
-        self.compute_ns = np.zeros(self.n, dtype=np.int64)
+        self.compute_ns = np.zeros(self.n, dtype=np.int64)  # the compiled physics call
+        self.handling_ns = np.zeros(self.n, dtype=np.int64)  # finish_interval as a whole
         self.switch_s = np.full(self.n, np.nan)
         self.slips: Any = None  # the realtime loop's Slips, once it ran
 
@@ -217,10 +224,13 @@ class PlantEmulator:
         self.first_seen.setdefault(f"rejected_{reason}", self.k * self.period_s)
         self.log.event(f"rejected {reason}", detail)
 
-    def on_frame(self, frame: Frame, t_rel_s: float) -> None:
+    def on_frame(self, frame: Frame, t_rel_s: float, can_answer: bool = True) -> None:
         """A received frame, ``t_rel_s`` after the current sample's deadline.
 
-        Every frame is classified; only a valid, trusted, fresh command moves the valves.
+        Every frame is classified; only a valid, trusted, fresh command moves the valves. A
+        command counts as the answer to sample k only if ``can_answer``: it arrived after the
+        sensor frame of k went out (an unsolicited safe command a controller sends on its own
+        timeout may carry the number of a sample not sent yet: it acts, it answers nothing).
         """
         try:
             part = self.codec.decode(*frame)
@@ -287,7 +297,7 @@ class PlantEmulator:
         # in force from the first sub-step boundary at or after its arrival (never in the past)
         boundary = min(self.n_sub, math.ceil(max(t_rel_s, 0.0) / self.h - 1e-9))
         self._pending.append((boundary, u))
-        if age == 0 and self.k < self.n and t_rel_s <= self.period_s:
+        if can_answer and age == 0 and self.k < self.n and t_rel_s <= self.period_s:
             self.answered[self.k] = True
             self.switch_s[self.k] = boundary * self.h
 
@@ -372,17 +382,52 @@ class PlantEmulator:
         """Integrate [t_k, t_k+1) with the commands received for it, record sample k, move on.
 
         Each command is in force from its sub-step boundary (the first at or after its arrival);
-        one compiled call per segment. Commands that arrived too late for this interval take
-        effect at the start of the next one."""
+        the whole interval, its segments and its record are one compiled call. Commands that
+        arrived too late for this interval take effect at the start of the next one."""
         start = time.perf_counter_ns()
         k = self.k
         if not self.answered[k]:
             self.counters.add("missed_samples")
-        rec = self.recorder
-        rec.t[k] = k * self.period_s
-        rec.states[k] = self.x
-        j = 0
         u = self._u
+        pending = self._pending
+        if self.faults is None and (
+            not pending or (len(pending) == 1 and pending[0][0] < self.n_sub)
+        ):  # the common case, no arrays to fill: at most one switch (the answer)
+            rec = self.recorder
+            j, new = pending[0] if pending else (self.n_sub, u)
+            t_kernel = time.perf_counter_ns()
+            self._interval2(
+                self.model.model_id,
+                k,
+                k * self.period_s,
+                self.n_sub,
+                self.x,
+                j,
+                u[0],
+                u[1],
+                new[0],
+                new[1],
+                self._pp,
+                self.h,
+                self.energy,
+                rec.t,
+                rec.states,
+                rec.u,
+            )
+            done = time.perf_counter_ns()
+            if self._interval2 is plant_kernels.advance_interval2:  # compiled now: its entry
+                self._interval2 = direct(plant_kernels.advance_interval2)
+            self._pending = []
+            self._u = self.applied = new
+            self.compute_ns[k] = done - t_kernel
+            self.handling_ns[k] = done - start
+            self.k += 1
+            self._watchdog()
+            return
+        bounds, u1s, u2s = self._seg_bounds, self._seg_u1, self._seg_u2
+        n_seg = 1
+        bounds[0] = 0
+        u1s[0], u2s[0] = u
         if self._pending:
             self._pending.sort(key=lambda p: p[0])
             late = []
@@ -390,16 +435,50 @@ class PlantEmulator:
                 if boundary >= self.n_sub:
                     late.append((0, new))
                     continue
-                self._integrate(j, boundary, u)
-                j = max(j, boundary)
+                if boundary > bounds[n_seg - 1]:
+                    if n_seg == len(bounds):  # more switches than segments: keep the last ones
+                        bounds[1:-1], u1s[1:-1], u2s[1:-1] = bounds[2:], u1s[2:], u2s[2:]
+                        n_seg -= 1
+                    bounds[n_seg] = boundary
+                    n_seg += 1
+                u1s[n_seg - 1], u2s[n_seg - 1] = new
                 u = new
             self._pending = late
-        self._integrate(j, self.n_sub, u)
+        rec = self.recorder
+        t0 = k * self.period_s
+        if self.faults is None:
+            self._interval(
+                self.model.model_id,
+                k,
+                t0,
+                self.n_sub,
+                self.x,
+                bounds,
+                u1s,
+                u2s,
+                n_seg,
+                self._pp,
+                self.h,
+                self.energy,
+                rec.t,
+                rec.states,
+                rec.u,
+            )
+            if self._interval is plant_kernels.advance_interval:  # compiled now: its entry
+                self._interval = direct(plant_kernels.advance_interval)
+            self.compute_ns[k] = time.perf_counter_ns() - start
+        else:
+            rec.t[k] = t0
+            rec.states[k] = self.x
+            for seg in range(n_seg):
+                j1 = int(bounds[seg + 1]) if seg + 1 < n_seg else self.n_sub
+                self._integrate(int(bounds[seg]), j1, (float(u1s[seg]), float(u2s[seg])))
+            rec.u[k, 0], rec.u[k, 1] = u
         self._u = u
-        rec.u[k, 0] = u[0]
-        rec.u[k, 1] = u[1]
         self.applied = u
-        self.compute_ns[k] = time.perf_counter_ns() - start
+        self.handling_ns[k] = time.perf_counter_ns() - start
+        if self.compute_ns[k] == 0:
+            self.compute_ns[k] = self.handling_ns[k]
         self.k += 1
         self._watchdog()
 
@@ -444,6 +523,7 @@ class PlantEmulator:
         out["deadline_ns"] = self.deadline_ns[:n]
         out["cmd_rx_ns"] = self.cmd_rx_ns[:n]
         out["plant_compute_ns"] = self.compute_ns[:n]
+        out["plant_handling_ns"] = self.handling_ns[:n]
         out["switch_s"] = self.switch_s[:n]
         out["answered"] = self.answered[:n]
         return out
@@ -588,8 +668,12 @@ def _take(emu: PlantEmulator, got: tuple[Frame, int], deadline_ns: int | None) -
     """One received frame into the emulator, at its arrival time relative to the interval."""
     frame, t_rx = got
     k = emu.k
-    emu.on_frame(frame, 0.0 if deadline_ns is None else (t_rx - deadline_ns) / NS)
-    if deadline_ns is not None and emu.has_answer() and emu.cmd_rx_ns[k] == 0:
+    if deadline_ns is None:  # between samples: in force from the next interval's start
+        emu.on_frame(frame, 0.0, can_answer=False)
+        return
+    sent = k < emu.n and emu.sensor_tx_ns[k] != 0 and t_rx >= emu.sensor_tx_ns[k]
+    emu.on_frame(frame, (t_rx - deadline_ns) / NS, can_answer=sent)
+    if emu.has_answer() and emu.cmd_rx_ns[k] == 0:
         emu.cmd_rx_ns[k] = t_rx
 
 

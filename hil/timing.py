@@ -108,8 +108,12 @@ def timing_section(
         # frame received -> command handed to the bus, in the controller (decode, checks, step,
         # encode)
         "controller_handling_us": stats_us(np.where(handling > 0, handling, np.nan)),
-        # one 1 ms sample of the plant (all its sub-steps, compiled) and its record
+        # one 1 ms sample of the plant: the compiled call (all sub-steps, the record) ...
         "plant_compute_us": stats_us(plant["plant_compute_ns"]),
+        # ... and the emulator's whole interval step around it (segments, watchdog)
+        "plant_handling_us": stats_us(
+            plant["plant_handling_ns"] if "plant_handling_ns" in plant else np.full(1, np.nan)
+        ),
     }
 
 

@@ -445,6 +445,74 @@ def advance_substeps(
 
 
 @njit(cache=True, error_model="numpy")
+def advance_interval(
+    model: int,
+    k: int,
+    t0: float,
+    n_sub: int,
+    x: Array,
+    bounds: NDArray[np.int64],
+    u1s: Array,
+    u2s: Array,
+    n_seg: int,
+    p: Array,
+    h: float,
+    energy: Array,
+    rec_t: Array,
+    rec_x: Array,
+    rec_u: Array,
+) -> None:
+    """One sample interval [t0, t0 + n_sub h) in command segments, recorded, in one call.
+
+    Segment s holds (u1s[s], u2s[s]) from sub-step bounds[s] (bounds[0] == 0, increasing) to the
+    next segment's bound (the last to n_sub). Row k of the record gets t0, the state at t0 and
+    the command in force at the end (the emulator's convention)."""
+    rec_t[k] = t0
+    for i in range(x.shape[0]):
+        rec_x[k, i] = x[i]
+    for seg in range(n_seg):
+        j1 = bounds[seg + 1] if seg + 1 < n_seg else n_sub
+        advance_substeps(model, t0, bounds[seg], j1, x, u1s[seg], u2s[seg], p, h, energy)
+    rec_u[k, 0] = u1s[n_seg - 1]
+    rec_u[k, 1] = u2s[n_seg - 1]
+
+
+@njit(cache=True, error_model="numpy")
+def advance_interval2(
+    model: int,
+    k: int,
+    t0: float,
+    n_sub: int,
+    x: Array,
+    j_switch: int,
+    u1a: float,
+    u2a: float,
+    u1b: float,
+    u2b: float,
+    p: Array,
+    h: float,
+    energy: Array,
+    rec_t: Array,
+    rec_x: Array,
+    rec_u: Array,
+) -> None:
+    """:func:`advance_interval` for the common case of at most one switch, with scalars: the
+    command (u1a, u2a) up to sub-step j_switch, then (u1b, u2b) (no switch: j_switch = n_sub)."""
+    rec_t[k] = t0
+    for i in range(x.shape[0]):
+        rec_x[k, i] = x[i]
+    if j_switch > 0:
+        advance_substeps(model, t0, 0, min(j_switch, n_sub), x, u1a, u2a, p, h, energy)
+    if j_switch < n_sub:
+        advance_substeps(model, t0, j_switch, n_sub, x, u1b, u2b, p, h, energy)
+        rec_u[k, 0] = u1b
+        rec_u[k, 1] = u2b
+    else:
+        rec_u[k, 0] = u1a
+        rec_u[k, 1] = u2a
+
+
+@njit(cache=True, error_model="numpy")
 def outputs(
     model: int, t: float, x: Array, u1: float, u2: float, p: Array
 ) -> tuple[float, float, float, float, float, float]:
