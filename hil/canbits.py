@@ -81,6 +81,37 @@ def _frame_bits(arbitration_id: int, data: NDArray[np.uint8], extended: bool) ->
     return n + _stuff_count(bits, n) + FIXED_TAIL_BITS
 
 
+@njit(cache=True)
+def _frame_bits_batch(
+    ids: NDArray[np.int64],
+    ext: NDArray[np.bool_],
+    dlc: NDArray[np.int64],
+    data: NDArray[np.uint8],
+    out: NDArray[np.int64],
+) -> None:
+    for i in range(ids.shape[0]):
+        out[i] = _frame_bits(ids[i], data[i, : dlc[i]], ext[i])
+
+
+def frame_bits_many(frames: list[tuple[int, bytes, bool]]) -> NDArray[np.int64]:
+    """:func:`frame_bits` of many frames (arbitration id, data, extended) in one compiled call."""
+    n = len(frames)
+    ids = np.empty(n, dtype=np.int64)
+    ext = np.empty(n, dtype=np.bool_)
+    dlc = np.empty(n, dtype=np.int64)
+    data = np.zeros((n, 8), dtype=np.uint8)
+    for i, (arb, payload, extended) in enumerate(frames):
+        if len(payload) > 8:
+            raise ValueError("classical CAN carries at most 8 data bytes")
+        ids[i] = arb
+        ext[i] = extended
+        dlc[i] = len(payload)
+        data[i, : len(payload)] = np.frombuffer(payload, dtype=np.uint8)
+    out = np.empty(n, dtype=np.int64)
+    _frame_bits_batch(ids, ext, dlc, data, out)
+    return out
+
+
 def _check(data: bytes) -> NDArray[np.uint8]:
     if len(data) > 8:
         raise ValueError("classical CAN carries at most 8 data bytes")

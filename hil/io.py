@@ -2,9 +2,11 @@
 and log every frame to a standard file (candump ``.log``, BLF, ASC).
 
 Lean by design: ``send`` and ``recv`` do only the bus call and append one tuple to a pending list;
-the bookkeeping (frames per ID, exact stuffed bits, the log file) happens in :meth:`BusPort.flush`,
-which the runners call after the command is out. Memory stays bounded whatever the run's length:
-nothing per frame is kept beyond the next flush (the log is streamed to its file).
+the bookkeeping (frames per ID, exact stuffed bits counted by a compiled kernel over a whole
+batch) happens in :meth:`BusPort.flush`, which the runners call after the command is out and
+which does its work once per ``BOOKKEEPING_BATCH`` frames. Without a log, memory stays bounded
+whatever the run's length (nothing per frame outlives its batch); with one (the emulator, whose
+run has a length), the frames are kept and the file is written once, when the run ends.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 
 import can
 
-from hil.canbits import frame_bits
+from hil.canbits import frame_bits, frame_bits_many
 from hil.codec import Frame
 from hil.errors import BusError
 from hil.supervision import Counters, RateLimitedLog
@@ -26,6 +28,8 @@ from hil.supervision import Counters, RateLimitedLog
 #: Consecutive send or receive failures after which the bus counts as down.
 MAX_CONSECUTIVE_SEND_ERRORS = 50
 MAX_CONSECUTIVE_RECV_ERRORS = 50
+#: Frames per bookkeeping batch (one compiled bit count, one pass over the counters).
+BOOKKEEPING_BATCH = 256
 
 
 def _spin_until(now_ns: Callable[[], int]) -> Callable[[int], None]:
@@ -77,10 +81,10 @@ class BusPort:
         self._by_id: dict[int, int] = {}
         self.log_frames = 0
         self.log_path = log_path if record else None
-        self._writer: Any = None
+        self._record: list[tuple[int, Frame, bool]] | None = [] if self.log_path else None
         if self.log_path is not None:
             self.log_path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = can.Logger(str(self.log_path))  # .log candump, .blf, .asc, ...
+            self.log_path.touch()  # fails now, not at the end, if the path is unusable
         self._send_errors_in_row = 0
         self._recv_errors_in_row = 0
         self._last_rx_timestamp: float | None = None
@@ -256,18 +260,37 @@ class BusPort:
         self._pending.append((time.monotonic_ns(), frame, True))
         return frame, float(msg.timestamp or 0.0)
 
-    def flush(self) -> None:
-        """The deferred bookkeeping of the frames since the last call: counts per ID, exact
-        stuffed bits, and the log file. Call it when nothing is urgent (after the command)."""
+    def flush(self, force: bool = False) -> None:
+        """The deferred bookkeeping: counts per ID and exact stuffed bits of the frames since the
+        last batch, once ``BOOKKEEPING_BATCH`` frames are pending (or with ``force``). Call it
+        when nothing is urgent (after the command); it costs nothing between batches."""
+        if not force and len(self._pending) < BOOKKEEPING_BATCH:
+            return
         pending, self._pending = self._pending, []
         # the realtime-to-monotonic offset of receive stamps, kept current (NTP may slew)
         self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
-        writer = self._writer
+        if not pending:
+            return
+        bits = frame_bits_many(
+            [(f.arbitration_id, f.data, f.is_extended_id) for _, f, _ in pending]
+        )
+        by_id = self._by_id
+        for (_, f, is_rx), b in zip(pending, bits.tolist(), strict=True):
+            self._bits[is_rx] += b
+            by_id[f.arbitration_id] = by_id.get(f.arbitration_id, 0) + 1
+        if self._record is not None:
+            self._record.extend(pending)
+
+    def close_log(self) -> int:
+        """Write the log file (python-can's writer for its extension: .log candump, .blf, .asc,
+        ...) once, at the end; returns the number of frames it holds."""
+        self.flush(force=True)
+        record, self._record = self._record, None
+        if record is None or self.log_path is None:
+            return self.log_frames
         offset = self._epoch_offset
-        for ts, f, is_rx in pending:
-            self._bits[is_rx] += frame_bits(f.arbitration_id, f.data, f.is_extended_id)
-            self._by_id[f.arbitration_id] = self._by_id.get(f.arbitration_id, 0) + 1
-            if writer is not None:
+        with can.Logger(str(self.log_path)) as writer:
+            for ts, f, is_rx in record:
                 writer.on_message_received(
                     can.Message(
                         timestamp=ts / 1e9 + offset,
@@ -278,19 +301,11 @@ class BusPort:
                         channel=self.channel_name,
                     )
                 )
-                self.log_frames += 1
-
-    def close_log(self) -> int:
-        """Flush and close the log file; returns the number of frames it holds."""
-        self.flush()
-        if self._writer is not None:
-            with contextlib.suppress(Exception):
-                self._writer.stop()
-            self._writer = None
+        self.log_frames = len(record)
         return self.log_frames
 
     def stats(self) -> dict[str, Any]:
-        self.flush()
+        self.flush(force=True)
         return {
             "frames_tx": self.frames_tx,
             "frames_rx": self.frames_rx,

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.canbits import frame_bits
+from hil.canbits import frame_bits, frame_bits_many
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.hydraulics import params_array
 from plant_emulator.params import PlantParams
@@ -30,6 +30,7 @@ def warm_up(codec: Any = None, controller: Any = None) -> float:
         x = np.array([0.0, 0.0, 1.6e6, 3.4e6, 5e6][: 5 if model == 0 else 4])
         plant_kernels.advance_substeps(model, 0.0, 0, 1, x, 0.1, 2.0, p, 1e-4, energy)
     frame_bits(0x100, bytes(8))
+    frame_bits_many([(0x100, bytes(8), False)])
     if controller is not None:
         twin = type(controller)(controller.config, controller.trajectory, controller.period_s)
         twin.step(0.0, 0.0)

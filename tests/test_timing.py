@@ -262,3 +262,32 @@ def test_a_late_controller_is_still_missed_and_trips_the_watchdog_under_slip() -
     assert sched is not None and sched.slips.count == 0  # the emulator itself was never late
     assert emu.result()["missed_samples"] >= 10
     assert emu.counters.get("watchdog_trips") == 1
+
+
+def test_statistics_mask_samples_without_an_answer_and_report_min() -> None:
+    """Samples that were never answered have no round trip: their 0 stamps must not enter the
+    means (they once made controller_to_plant_us.mean about -14 000 000 us)."""
+    emu, link = _realtime(lambda k: 1_400_000 if k % 10 == 5 else 200_000, duration_s=0.1)
+    t = timing_section(emu.arrays(), link.node.arrays(), emu.result(), emu.scenario)
+    for key in ("round_trip_us", "controller_to_plant_us", "latency_us", "sensor_to_controller_us"):
+        s = t[key]
+        assert s["min"] is not None and s["min"] >= 0.0, key
+        assert s["min"] <= s["p50"] <= s["max"], key
+        assert s["min"] <= s["mean"] <= s["max"], key
+    # the fake link delivers each answer exactly 200 us after its sensor frame
+    assert t["round_trip_us"]["mean"] == pytest.approx(200.0)
+    assert t["round_trip_us"]["count"] == 90
+    assert t["controller_to_plant_us"]["max"] == pytest.approx(0.0)  # sent and received at once
+
+
+def test_host_warning_only_when_the_rate_was_not_held() -> None:
+    from hil.run import host_warning
+
+    ok = {"samples": 10_000, "missed_samples": 50, "rate_hz": 1000.0, "round_trip_us": {},
+          "slips": {"count": 3, "total_ms": 20.0, "max_ms": 9.0}}  # fmt: skip
+    assert host_warning("OFDESC", ok, "realtime") == ""
+    missed = {**ok, "missed_samples": 150}
+    assert "missed 150 of 10000" in host_warning("OFDESC", missed, "realtime")
+    slipped = {**ok, "slips": {"count": 40, "total_ms": 250.0, "max_ms": 30.0}}
+    assert "slipped 250.0 ms in 40 stalls" in host_warning("OFDESC", slipped, "realtime")
+    assert host_warning("OFDESC", missed, "lockstep") == ""
