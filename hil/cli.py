@@ -261,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="closed loop over CAN: emulator and controller processes on one bus",
         description="Start the controller, then the plant emulator, on one bus (default: "
-        "socketcan vcan0 where it exists, else udp_multicast on a port of this run's own), run "
+        "socketcan vcan0 where it exists, else hil_local on a channel of this run's own), run "
         "the scenario for each controller, stop both, and report like hil sim plus bus and "
         "timing figures. Writes summary.json, the bus log (candump .log), time series and plots.",
     )
