@@ -153,6 +153,8 @@ class PlantEmulator:
         self.handling_ns = np.zeros(self.n, dtype=np.int64)  # finish_interval as a whole
         self.switch_s = np.full(self.n, np.nan)
         self.slips: Any = None  # the realtime loop's Slips, once it ran
+        self._sensor_sample: PositionSample | None = None  # what the last sensor frame carried
+        self.lockstep_rt_ns = 0.0  # lockstep: smoothed round trip, sets the retransmit timeout
 
     # ----------------------------------------------------------------- frames out
     @property
@@ -170,13 +172,23 @@ class PlantEmulator:
             y = reported
         sample = PositionSample(self.k % 65536, y, 0)
         try:
-            return encode_position(self.codec, sample)
+            frames = encode_position(self.codec, sample)
         except EncodeError:
             # Beyond the sensor's range (e.g. pushed into an end stop by a fault): report a fault.
             self.counters.add("sensor_out_of_range")
             lo, hi = self.scenario.plant.stroke_min_m, self.scenario.plant.stroke_max_m
-            clamped = min(max(y, lo), hi)
-            return encode_position(self.codec, PositionSample(self.k % 65536, clamped, 1))
+            sample = PositionSample(self.k % 65536, min(max(y, lo), hi), 1)
+            frames = encode_position(self.codec, sample)
+        self._sensor_sample = sample
+        return frames
+
+    def retransmit_frames(self) -> list[Frame]:
+        """The sensor frame(s) of the current sample again: the same sample counter and value,
+        a fresh alive counter (a retransmission is a new transmission for E2E; a receiver that
+        already has the sample tells it from a duplicate by the counter and answers again)."""
+        if self._sensor_sample is None or self._sensor_sample.sample != self.k % 65536:
+            return self.sensor_frames()
+        return encode_position(self.codec, self._sensor_sample)
 
     def telemetry_frames(self) -> list[Frame]:
         """Decimated telemetry (pressures, motion, energy, status) of the current state."""
@@ -545,8 +557,10 @@ Receiver = Callable[[float], "tuple[Frame, int] | None"]
 @dataclass
 class PlantRunSettings:
     mode: str = "lockstep"
-    lockstep_timeout_s: float = 2.0  # give up on a silent controller after this long
-    lockstep_retries: int = 3  # resend the sensor frame this often before giving up
+    # lockstep: resend the sample after max(this, 5 x the smoothed round trip) without an answer,
+    # and give up after lockstep_give_up_s without one
+    lockstep_timeout_s: float = 0.02
+    lockstep_give_up_s: float = 30.0
     start_delay_s: float = 0.2  # realtime: first deadline this long after start
     # realtime, when the emulator itself falls behind: "slip" its grid (default), or keep the
     # strict wall clock and "skip" the missed samples (a sensor's fixed grid) or "burst" them
@@ -711,27 +725,34 @@ def _wait_lockstep(
     settings: PlantRunSettings,
     stop: Callable[[], bool] = lambda: False,
 ) -> None:
+    """Wait for the answer to the current sample; retransmit the sample (fresh alive counter)
+    after max(lockstep_timeout_s, 5 x the smoothed round trip) without one, until
+    lockstep_give_up_s. Frames that arrive meanwhile are taken as they come."""
     k = emu.k
-    tries = 0
-    give_up = t_sent_ns + round(settings.lockstep_timeout_s * NS)
+    resend_ns = max(round(settings.lockstep_timeout_s * NS), round(5 * emu.lockstep_rt_ns))
+    give_up = t_sent_ns + round(settings.lockstep_give_up_s * NS)
+    resend_at = t_sent_ns + resend_ns
     while not emu.has_answer() and not stop():
         now = clock.now_ns()
         if now >= give_up:
-            tries += 1
-            if tries > settings.lockstep_retries:
-                raise PeerTimeout(
-                    f"no command answering sample {k} within "
-                    f"{settings.lockstep_timeout_s * (settings.lockstep_retries + 1):g} s: "
-                    "is the controller running on the same bus, profile and rate?"
-                )
+            raise PeerTimeout(
+                f"no command answering sample {k} within {settings.lockstep_give_up_s:g} s "
+                f"({emu.counters.get('sensor_retransmissions')} retransmissions so far): is the "
+                "controller running on the same bus, profile and rate?"
+            )
+        if now >= resend_at:
             emu.counters.add("sensor_retransmissions")
-            for f in frames:
+            for f in emu.retransmit_frames():
                 send(f)
-            give_up = now + round(settings.lockstep_timeout_s * NS)
+            resend_at = now + resend_ns
             continue
-        got = recv(min(0.05, (give_up - now) / NS))
+        got = recv(min(0.05, (min(resend_at, give_up) - now) / NS))
         if got is not None:
             frame, t_rx = got
             emu.on_frame(frame, 0.0)
             if emu.has_answer():
                 emu.cmd_rx_ns[k] = t_rx
+                rt = t_rx - t_sent_ns
+                emu.lockstep_rt_ns = (
+                    rt if not emu.lockstep_rt_ns else (0.9 * emu.lockstep_rt_ns + 0.1 * rt)
+                )

@@ -197,8 +197,15 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--lockstep-timeout-s",
         type=float,
-        default=2.0,
-        help="lockstep: resend the sample after this long without an answer (default 2)",
+        default=0.02,
+        help="lockstep: resend the sample (same counter and value, fresh alive counter) after "
+        "max(this, 5 x the smoothed round trip) without an answer (default 0.02)",
+    )
+    p.add_argument(
+        "--lockstep-give-up-s",
+        type=float,
+        default=30.0,
+        help="lockstep: give up (error) after this long without an answer (default 30)",
     )
     p.add_argument(
         "--out", default="out/plant", help="directory for plant.json/.npz (default out/plant)"
@@ -280,6 +287,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     settings = PlantRunSettings(
         mode=args.mode,
         lockstep_timeout_s=args.lockstep_timeout_s,
+        lockstep_give_up_s=args.lockstep_give_up_s,
         start_delay_s=args.start_delay_s,
         catch_up=args.catch_up,
         slip_threshold_s=args.slip_threshold_s,
@@ -620,7 +628,7 @@ def run_inprocess(
             emu,
             plant_port.send,
             plant_port.recv_stamped,
-            PlantRunSettings(mode=mode, lockstep_timeout_s=2.0, start_delay_s=0.05),
+            PlantRunSettings(mode=mode, start_delay_s=0.05),
             after_sample=plant_port.flush,
         )
         thread.join(10.0)
