@@ -22,7 +22,7 @@ import os
 import random
 import secrets
 import socket
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -229,9 +229,22 @@ def to_message(frame: Frame, timestamp: float = 0.0) -> can.Message:
     )
 
 
-def id_filters(ids: set[int]) -> list[dict[str, Any]]:
-    """Exact-match receive filters (kernel filters on SocketCAN)."""
-    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
+def id_filters(ids: Iterable[int | tuple[int, bool]]) -> list[dict[str, Any]]:
+    """Exact-match receive filters (kernel filters on SocketCAN), 11- or 29-bit.
+
+    Each entry is an arbitration ID (29-bit if it does not fit 11 bits) or an
+    (arbitration ID, is_extended) pair, as a DBC message gives it (``frame_id``,
+    ``is_extended``): a 29-bit ID is matched with the 29-bit mask and the extended flag."""
+    out = []
+    for entry in sorted({e if isinstance(e, tuple) else (e, e > 0x7FF) for e in ids}):
+        arb, extended = entry
+        if arb < 0 or arb > (0x1FFFFFFF if extended else 0x7FF):
+            raise ParameterError(
+                f"CAN ID 0x{arb:X} does not fit a {'29' if extended else '11'}-bit identifier"
+            )
+        mask = 0x1FFFFFFF if extended else 0x7FF
+        out.append({"can_id": arb, "can_mask": mask, "extended": bool(extended)})
+    return out
 
 
 def add_bus_options(p: Any) -> None:

@@ -97,6 +97,7 @@ GROUP_FIELDS: dict[str, dict[str, bool]] = {
         "x3_estimate_mps2": False,
         "x4_estimate_mps3": False,
         "d1_estimate_mps2": False,
+        "status_saturated": False,
     },
 }
 REQUIRED_GROUPS = ("position", "command")

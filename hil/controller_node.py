@@ -30,6 +30,14 @@ from hil.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, 
 from plant_emulator.errors import InvalidInput, ParameterError
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
+#: Bit of each status value in the ``status_saturated`` mask (see the DBC's comment).
+SATURATION_BITS = {
+    "x3_estimate_mps2": 1,
+    "x4_estimate_mps3": 2,
+    "d1_estimate_mps2": 4,
+    "tracking_error_m": 8,
+    "velocity_estimate_mps": 8,
+}
 
 #: Columns of the controller's per-sample record, in order.
 RECORD_COLUMNS = (
@@ -160,6 +168,15 @@ class ControllerNode:
         self.supervisor = StreamSupervisor(self.safety.trust)
         self.log = RateLimitedLog("hil controller")
         self._assembler = GroupAssembler(codec, "position")
+        # the SI range of every mapped status signal, to saturate instead of dropping a frame
+        self._status_limits: dict[str, tuple[float, float]] = {}
+        for m in codec.messages("status"):
+            for name, sig in m.fields.items():
+                lo = -math.inf if sig.minimum is None else sig.minimum * sig.si_per_unit
+                hi = math.inf if sig.maximum is None else sig.maximum * sig.si_per_unit
+                # the encodable range: the limit itself quantised inward by one step
+                step = abs(sig.scale) * sig.si_per_unit
+                self._status_limits[name] = (lo + 0.5 * step, hi - 0.5 * step)
         order = ("u1_v", "u2_v", "mode")
         self._command_encoders = []
         for m in codec.messages("command"):
@@ -186,7 +203,10 @@ class ControllerNode:
         capacity = record_samples or samples or round(60.0 / period_s)
         self.recording = Recording(capacity)
         self._post: tuple[int, int, int, int, float, float, float, float] | None = None
+        # samples answered: with any command, and with an ACTIVE one (the control law's)
         self.answered = 0
+        self.answered_active = 0
+        self.answered_safe = 0
 
     @property
     def done(self) -> bool:
@@ -389,6 +409,8 @@ class ControllerNode:
             self.last_sample, self.k = sample, k
             frames = self._safe_frames(sample)
             self._last_frames = frames
+            self.answered += 1  # answered, with the safe command
+            self.answered_safe += 1
             self._post = (
                 k,
                 sample,
@@ -433,6 +455,8 @@ class ControllerNode:
         self.last_sample, self.k = sample, k
         self._last_frames = frames
         self.answered += 1
+        if self.state == "ACTIVE":
+            self.answered_active += 1
         # bookkeeping waits until the command is on its way (after_send)
         self._post = (k, sample, t_rx_ns, compute, y, t, u1, u2)
         return frames
@@ -464,6 +488,9 @@ class ControllerNode:
         return self._status(k, sample)
 
     def _status(self, k: int, sample: int) -> list[Frame]:
+        """Status frames (decimated): every value that leaves its signal's range is sent at the
+        limit and flagged (``status_saturated``: bit 0 x3, bit 1 x4, bit 2 d1, bit 3 tracking
+        error or velocity) and counted, never dropped."""
         if self.status_every == 0 or k % self.status_every:
             return []
         est = self.controller.estimates()
@@ -475,6 +502,15 @@ class ControllerNode:
             "x4_estimate_mps3": est.get("x4_mps3", 0.0),
             "d1_estimate_mps2": est.get("d1_mps2", 0.0),
         }
+        mask = 0
+        for name, bit in SATURATION_BITS.items():
+            lo, hi = self._status_limits.get(name, (-math.inf, math.inf))
+            v = values[name]
+            if not lo <= v <= hi:  # NaN too: sent as the lower limit, flagged
+                values[name] = lo if not v >= lo else hi
+                mask |= bit
+                self.counters.add(f"status_saturated_{name}")
+        values["status_saturated"] = mask
         frames = []
         for m in self.codec.messages("status"):
             part = {key: v for key, v in values.items() if key in m.fields}
@@ -486,7 +522,10 @@ class ControllerNode:
 
     def result(self) -> dict[str, Any]:
         return {
-            "answered": self.answered,
+            "answered": self.answered,  # every sample answered, whatever the command
+            "answered_active": self.answered_active,  # ... by the control law (mode ACTIVE)
+            "answered_safe": self.answered_safe,  # ... with the safe command, in FAULT
+            "repeated_samples": self.counters.get("repeated_samples"),  # answered again
             "last_k": self.k,
             "counters": dict(self.counters.counts),
             "state": self.state,

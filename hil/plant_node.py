@@ -155,6 +155,8 @@ class PlantEmulator:
         self.slips: Any = None  # the realtime loop's Slips, once it ran
         self._sensor_sample: PositionSample | None = None  # what the last sensor frame carried
         self.lockstep_rt_ns = 0.0  # lockstep: smoothed round trip, sets the retransmit timeout
+        # lockstep: sample counter -> answers still expected for its retransmissions (bounded)
+        self._expected_repeats: dict[int, int] = {}
 
     # ----------------------------------------------------------------- frames out
     @property
@@ -260,6 +262,12 @@ class PlantEmulator:
             self.counters.add("late_commands")  # arrived after the period of its sample
         if part.sample is not None and self.applied_sample is not None:
             behind = sample_delta(self.applied_sample, part.sample)
+            if behind == 0 and self._expected_repeats.get(part.sample, 0) > 0:
+                # lockstep: the controller answered a retransmitted sample once more (the first
+                # answer was in flight): expected, not acted upon, not an anomaly
+                self._expected_repeats[part.sample] -= 1
+                self.counters.add("answers_to_retransmissions")
+                return
             if behind >= 0:  # not newer than the command in force: obsolete, whatever its E2E
                 self._reject(
                     "duplicate" if behind == 0 else "out_of_order",
@@ -742,6 +750,12 @@ def _wait_lockstep(
             )
         if now >= resend_at:
             emu.counters.add("sensor_retransmissions")
+            emu.first_seen.setdefault("sensor_retransmission", k * emu.period_s)
+            sample = k % 65536
+            repeats = emu._expected_repeats
+            repeats[sample] = repeats.get(sample, 0) + 1
+            while len(repeats) > 64:
+                del repeats[next(iter(repeats))]
             for f in emu.retransmit_frames():
                 send(f)
             resend_at = now + resend_ns

@@ -466,8 +466,12 @@ def cmd_controller(args: argparse.Namespace) -> int:
         args.fault_seed,
         out_dir / "faults_controller.json" if out_dir else None,
     )
-    ids = {m.frame_id for m in codec.messages("position")}
-    ids |= {m.frame_id for m in codec.messages("telemetry") if "valve_state" in m.fields}
+    ids = {(m.frame_id, m.is_extended) for m in codec.messages("position")}
+    ids |= {
+        (m.frame_id, m.is_extended)
+        for m in codec.messages("telemetry")
+        if "valve_state" in m.fields
+    }
     port = BusPort(
         open_bus(bus_cfg, can_filters=id_filters(ids)),
         wire_bitrate=bus_cfg.bitrate if args.wire_time else None,
@@ -604,7 +608,7 @@ def run_inprocess(
         ctrl, ctrl_codec, scenario.period_s, samples=scenario.samples, safety=safety
     )
     plant_port = BusPort(can.Bus(interface=interface, channel=channel))
-    ids = {m.frame_id for m in ctrl_codec.messages("position")}
+    ids = {(m.frame_id, m.is_extended) for m in ctrl_codec.messages("position")}
     ctrl_port = BusPort(can.Bus(interface=interface, channel=channel, can_filters=id_filters(ids)))
     warm_up(plant_codec, ctrl)
     errors: list[BaseException] = []

@@ -42,3 +42,42 @@ def warm_up(codec: Any = None, controller: Any = None) -> float:
         if callable(warm):
             warm()
     return time.perf_counter() - t0
+
+
+def warm_everything(profiles: tuple[str, ...] = ("default", "canopen")) -> float:
+    """Compile (or load) every kernel the project has: nodes, codec, offline loop, analysis."""
+    from controller import CONTROLLER_NAMES, ControllerConfig, make_controller
+    from controller.trajectory import Sine
+    from hil.codec import Codec, load_profile
+    from hil.sim import Scenario, simulate
+
+    t0 = time.perf_counter()
+    for name in CONTROLLER_NAMES:
+        warm_up(None, make_controller(name, ControllerConfig(), Sine(), 1e-3))
+        for plant in ("physical", "reduced"):
+            simulate(name, Scenario(duration_s=0.005, plant_model=plant))
+    for profile in profiles:
+        warm_up(Codec(load_profile(profile)))
+    from hil.wire import WireModel
+
+    simulate("pid", Scenario(duration_s=0.005), quantisation=WireModel("default").quantisation())
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hil.warmup``: fill numba's cache (e.g. before a CI stage in another machine:
+    with ``NUMBA_CPU_NAME=generic`` the cached code runs on any x86-64 CPU)."""
+    import argparse
+
+    from plant_emulator.jit import CACHE_DIR
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("--profiles", default="default,canopen", help="device profiles to compile")
+    args = p.parse_args(argv)
+    seconds = warm_everything(tuple(s for s in args.profiles.split(",") if s))
+    print(f"compiled or loaded every kernel in {seconds:.1f} s (cache {CACHE_DIR})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -14,6 +14,8 @@
 set -u
 out=${1:?usage: ci_vm_guest.sh OUT}
 py="$PWD/.venv/bin/python"  # absolute path: no shims, no PATH lookups (process starts are slow)
+# numba: the host compiled every kernel for a generic CPU into the cache we see (ci_vm_stage.py)
+export NUMBA_CPU_NAME=generic
 mkdir -p "$out"
 echo "[vm] kernel $(uname -r), up $(cut -d' ' -f1 /proc/uptime) s at the first command"
 

@@ -26,6 +26,7 @@ are reported with their reason (timeout, no qemu, no kernel). Python 3.11 standa
 from __future__ import annotations
 
 import argparse
+import os
 import csv
 import json
 import math
@@ -85,7 +86,9 @@ class Verdict:
 # --------------------------------------------------------------------------- running things
 
 
-def run_logged(argv: list[str], log: Path, timeout_s: float) -> tuple[int, list[str], float]:
+def run_logged(
+    argv: list[str], log: Path, timeout_s: float, env: dict[str, str] | None = None
+) -> tuple[int, list[str], float]:
     """Run argv, echo its output (stdout+stderr) line by line and keep it in ``log``.
 
     Returns (exit status, lines, seconds). A watchdog kills it after ``timeout_s``
@@ -101,6 +104,7 @@ def run_logged(argv: list[str], log: Path, timeout_s: float) -> tuple[int, list[
         stderr=subprocess.STDOUT,
         text=True,
         errors="replace",
+        env=None if env is None else {**os.environ, **env},
     )
     fired = threading.Event()
 
@@ -424,6 +428,17 @@ def main() -> int:
         OUT / "host-run.log",
         HOST_RUN_TIMEOUT_S,
     )
+
+    # numba: compile every kernel here, for a generic x86-64 CPU, into the cache the guest sees
+    # (the host's files are the guest's); compiling them under software emulation would take
+    # longer than the whole stage. The guest exports the same NUMBA_CPU_NAME.
+    say("host: compiling the kernels for a generic CPU (numba cache shared with the VM)")
+    rc, _, _ = run_logged(
+        [str(PYTHON), "-m", "hil.warmup"], OUT / "warmup.log", 600, {"NUMBA_CPU_NAME": "generic"}
+    )
+    if rc != 0:
+        say(f"ERROR: compiling the kernels failed (exit {rc}; log in {OUT_REL}/warmup.log)")
+        return 1
 
     say(f"VM: one boot for everything (timeout {vm_timeout:g} s)")
     # relative path: the guest's cwd is the repository, whatever its absolute path

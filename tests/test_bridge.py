@@ -1,11 +1,16 @@
 """The CAN bridge in-process: emulator and controller threads on python-can's virtual bus."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from controller import ControllerConfig, make_controller
+from controller.trajectory import Sine
+from hil.bus import id_filters
 from hil.codec import Codec, Frame, load_profile
+from hil.controller_node import ControllerNode
 from hil.e2e import e2e_p01_crc
 from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
 from hil.plant_node import PlantEmulator
@@ -14,6 +19,7 @@ from hil.sim import Scenario, simulate
 from hil.wire import WireModel
 
 SHORT = Scenario(duration_s=0.5)
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize(
@@ -32,6 +38,9 @@ def test_lockstep_on_virtual_bus_equals_offline_with_wire_quantisation(
     assert emu.result()["missed_samples"] == 0
     assert node.answered == SHORT.samples
     assert emu.rejected() == 0
+
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_canopen_quantisation_is_coarser_than_default() -> None:
@@ -112,3 +121,68 @@ def test_controller_node_answers_each_sample_once_and_repeats_on_resend() -> Non
     assert node.on_frame(bad, 3) == []
     assert node.counters.get("rejected_wrong_crc") == 1
     assert math.isfinite(node.controller.u1_v)
+
+
+def _extended_profile(tmp_path: Path) -> Path:
+    """The default frame set on 29-bit identifiers (0x18FF0100 ...), as a new DBC + profile."""
+    import re
+
+    dbc = (ROOT / "dbc" / "hil_ehs.dbc").read_text()
+    dbc = re.sub(
+        r"^BO_ (\d+) ",
+        lambda m: f"BO_ {0x80000000 | (0x18FF0000 + int(m.group(1)))} ",
+        dbc,
+        flags=re.M,
+    )
+    dbc = re.sub(
+        r"^(CM_ (?:SG_|BO_)|BA_ \"\w+\" BO_|VAL_) (\d+) ",
+        lambda m: f"{m.group(1)} {0x80000000 | (0x18FF0000 + int(m.group(2)))} ",
+        dbc,
+        flags=re.M,
+    )
+    (tmp_path / "ext.dbc").write_text(dbc)
+    toml = (ROOT / "dbc" / "default.toml").read_text().replace("hil_ehs.dbc", "ext.dbc")
+    (tmp_path / "ext.toml").write_text(toml)
+    return tmp_path / "ext.toml"
+
+
+def test_29_bit_identifiers_pass_the_receive_filters(tmp_path: Path) -> None:
+    """A profile on 29-bit IDs: the controller's exact-match filters let its frames through."""
+    profile = _extended_profile(tmp_path)
+    codec = Codec(load_profile(profile))
+    pos = codec.messages("position")[0]
+    assert pos.is_extended and pos.frame_id == 0x18FF0100
+    (flt,) = id_filters({(pos.frame_id, pos.is_extended)})
+    assert flt == {"can_id": 0x18FF0100, "can_mask": 0x1FFFFFFF, "extended": True}
+    sc = Scenario(duration_s=0.05)
+    result, emu, node = run_inprocess("ofdc", sc, profile=str(profile), mode="lockstep")
+    assert node.answered == sc.samples and emu.result()["missed_samples"] == 0
+    ref = simulate("ofdc", sc, quantisation=WireModel(str(profile)).quantisation())
+    assert np.array_equal(result.series["u1_v"], ref.series["u1_v"])
+
+
+def test_status_values_beyond_their_range_are_saturated_and_flagged() -> None:
+    """A tracking error beyond TrackingError's +-32 mm goes out at the limit, flagged in
+    ControllerObserver.Saturated (bit 3) and counted; no status frame is dropped."""
+    import cantools
+
+    db = cantools.database.load_file(str(ROOT / "dbc" / "hil_ehs.dbc"))
+    tx = Codec(load_profile("default"))
+    ctrl = make_controller("pid", ControllerConfig(), Sine(), 1e-3)
+    node = ControllerNode(ctrl, Codec(load_profile("default")), 1e-3)
+    frames: list[Frame] = []
+    for k in range(21):
+        cmd = node.on_frame(encode_position(tx, PositionSample(k, 0.05))[0], k * 1_000_000)
+        assert cmd, k
+        frames += node.after_send(k * 1_000_000 + 1000)
+    status = [
+        db.decode_message(f.arbitration_id, f.data) for f in frames if f.arbitration_id == 0x400
+    ]
+    observer = [
+        db.decode_message(f.arbitration_id, f.data) for f in frames if f.arbitration_id == 0x401
+    ]
+    assert len(status) == len(observer) == 3  # samples 0, 10, 20
+    assert all(s["TrackingError"] == pytest.approx(0.032, abs=2e-6) for s in status[1:])
+    assert all(int(o["Saturated"]) & 8 for o in observer[1:])
+    assert node.counters.get("status_saturated_tracking_error_m") >= 2
+    assert node.counters.get("status_out_of_range") == 0

@@ -116,7 +116,17 @@ def test_log_decodes_with_cantools_and_python_can(lockstep_run: Path) -> None:
         if name == "SensorPosition":
             samples.add(decoded["SampleCounter"])
             assert -0.2 <= decoded["Position"] <= 0.2
-    assert names["SensorPosition"] == 1500 and names["ValveCommand"] == 1500
+    # exactly the frames the DBC and the profile promise, once each (the sensor's and the
+    # command's retransmissions in lockstep, if the machine was slow, accounted for)
+    plant = json.loads((lockstep_run / "OFDESC" / "plant.json").read_text())
+    counters = plant["counters"]
+    resent = counters.get("sensor_retransmissions", 0)
+    assert names["SensorPosition"] == 1500 + resent
+    assert 1500 <= names["ValveCommand"] <= 1500 + resent
+    for telemetry in ("PlantPressures", "PlantMotion", "PlantEnergy", "PlantStatus"):
+        assert names[telemetry] == 150, telemetry  # every 10th sample, one frame each
+    for status in ("ControllerStatus", "ControllerObserver"):
+        assert names[status] == 150, status
     assert samples == set(range(1500))
     # cantools' own command-line decoder, outside the project's code
     text = log.read_text().splitlines()[:50]
