@@ -27,17 +27,33 @@ Common keys: ``t1``/``t2`` the window in scenario seconds (default: the whole ru
 probability per frame (default 1), ``burst`` the number of consecutive frames affected from t1
 (instead of t2), ``id`` a CAN ID (``0x110`` or ``272``; default: any), ``dir`` ``tx`` (default)
 or ``rx`` for frames the node receives, ``node`` ``plant`` or ``controller``: which process's bus
-gets the rule (default: the sender of the ID in the default profile, else the controller).
-Random choices use one seeded generator (``--fault-seed``), so a campaign is reproducible.
+gets the rule (default: the node that sends the ID, from the ``senders`` given to
+:func:`parse_faults`, which ``hil plant``/``hil controller`` build from their device profile with
+:func:`senders_for`; without them the table :data:`DEFAULT_SENDERS` of the built-in profiles;
+an ID nobody sends: the controller). Random choices use one seeded generator (``--fault-seed``),
+so a campaign is reproducible.
+
+Frames by role: a spec may name the frames of a logical group instead of a number,
+``id={position}``, ``{command}``, ``{telemetry}`` or ``{status}``; :func:`expand_roles` turns
+such a rule into one rule per CAN ID of that group in a profile (:func:`role_ids`), e.g.
+``drop:id={command},p=0.01`` is ``drop:id=0x110,p=0.01`` in the default profile and two rules,
+``id=0x210`` and ``id=0x211``, in ``canopen`` (whose command travels in two frames).
+:func:`parse_faults` refuses a role that was not expanded.
 """
 
 from __future__ import annotations
 
 import math
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from plant_emulator.errors import ParameterError
+
+if TYPE_CHECKING:
+    from hil.codec import Codec
 
 BUS_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt")
 PLANT_KINDS = (
@@ -64,7 +80,16 @@ _KEYS = {
     "step_m",
     "tau_s",
 }
-#: Who sends which ID in the default profile (for the default ``node`` of a bus rule).
+#: Which node sends the frames of each logical group of a profile.
+GROUP_SENDERS = {
+    "position": "plant",
+    "telemetry": "plant",
+    "command": "controller",
+    "status": "controller",
+}
+#: Who sends which ID in the built-in profiles (default and canopen): the default ``node`` of a
+#: bus rule when :func:`parse_faults` is given no ``senders`` (kept for compatibility; the nodes
+#: pass :func:`senders_for` of their own profile).
 DEFAULT_SENDERS = {
     0x100: "plant",
     0x300: "plant",
@@ -118,8 +143,60 @@ def _number(key: str, value: str) -> float:
         raise ParameterError(f"fault key {key} needs a number, got {value!r}") from None
 
 
-def parse_faults(spec: str | None) -> list[FaultRule]:
-    """Parse a spec (see the module docstring); ``@path`` reads it from a file."""
+def role_ids(codec: Codec) -> dict[str, tuple[int, ...]]:
+    """The CAN IDs of each logical group (role) of a profile, in the profile's order."""
+    return {g: tuple(m.frame_id for m in codec.messages(g)) for g in GROUP_SENDERS}
+
+
+def senders_for(codec: Codec) -> dict[int, str]:
+    """Which node sends each CAN ID of a profile: position and telemetry the plant, command
+    and status the controller (the ``senders`` of :func:`parse_faults`)."""
+    out: dict[int, str] = {}
+    for group, node in GROUP_SENDERS.items():
+        for can_id in role_ids(codec)[group]:
+            if out.get(can_id, node) != node:
+                raise ParameterError(
+                    f"CAN ID 0x{can_id:X} is sent by both the plant and the controller"
+                )
+            out[can_id] = node
+    return out
+
+
+_ROLE = re.compile(r"\{(\w+)\}")
+
+
+def expand_roles(spec: str, ids: Mapping[str, Sequence[int]]) -> str:
+    """Expand ``id={role}`` rules into one rule per CAN ID of that role (see the module
+    docstring); ``ids`` is :func:`role_ids` of a profile. Other rules pass unchanged.
+
+    A role the profile has no frame for is an error (the fault could not be injected)."""
+    out: list[str] = []
+    for raw in spec.replace("\n", ";").split(";"):
+        rule = raw.split("#", 1)[0].strip()
+        if not rule:
+            continue
+        found = _ROLE.findall(rule)
+        if not found:
+            out.append(rule)
+            continue
+        role = found[0]
+        if len(found) > 1 or f"id={{{role}}}" not in rule.replace(" ", ""):
+            raise ParameterError(f"a role may only name the id of a rule, once: {rule!r}")
+        if role not in ids:
+            raise ParameterError(f"unknown role {{{role}}} in {rule!r}; roles: {sorted(ids)}")
+        if not ids[role]:
+            raise ParameterError(f"the profile has no {role} frame for {rule!r}")
+        for can_id in ids[role]:
+            out.append(_ROLE.sub(f"0x{can_id:X}", rule))
+    return ";".join(out)
+
+
+def parse_faults(spec: str | None, senders: Mapping[int, str] | None = None) -> list[FaultRule]:
+    """Parse a spec (see the module docstring); ``@path`` reads it from a file.
+
+    ``senders`` maps a CAN ID to the node that sends it (``plant`` or ``controller``): the
+    default ``node`` of a bus rule with that ID (default: :data:`DEFAULT_SENDERS`)."""
+    senders = DEFAULT_SENDERS if senders is None else senders
     if not spec:
         return []
     if spec.startswith("@"):
@@ -144,12 +221,20 @@ def parse_faults(spec: str | None) -> list[FaultRule]:
             if not sep or key not in _KEYS:
                 raise ParameterError(f"bad fault option {item!r} in {raw!r}; keys: {sorted(_KEYS)}")
             kv[key] = value.strip()
+        if _ROLE.search(kv.get("id", "")):
+            raise ParameterError(
+                f"fault id {kv['id']} names a role: expand it for a profile first (expand_roles)"
+            )
         can_id = int(_number("id", kv["id"])) if kv.get("id", "any") != "any" else None
         direction = kv.get("dir", "tx")
         if direction not in ("tx", "rx"):
             raise ParameterError(f"fault dir must be tx or rx, got {direction!r}")
         node = kv.get("node") or (
-            "plant" if kind in PLANT_KINDS else DEFAULT_SENDERS.get(can_id or -1, "controller")
+            "plant"
+            if kind in PLANT_KINDS
+            else senders.get(can_id, "controller")
+            if can_id is not None
+            else "controller"
         )
         if node not in ("plant", "controller"):
             raise ParameterError(f"fault node must be plant or controller, got {node!r}")

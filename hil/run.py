@@ -39,7 +39,7 @@ from hil.controller_node import (
     run_controller,
 )
 from hil.errors import HilError
-from hil.fault_spec import FaultRule, parse_faults, rules_to_spec
+from hil.fault_spec import FaultRule, parse_faults, rules_to_spec, senders_for
 from hil.io import BusPort
 from hil.plant_faults import PlantFaults
 from hil.plant_node import MODES, PlantEmulator, PlantRunSettings, run_plant
@@ -258,7 +258,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     codec = Codec(load_profile(args.profile))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rules = [r for r in parse_faults(args.faults) if r.node == "plant"]
+    rules = [r for r in parse_faults(args.faults, senders_for(codec)) if r.node == "plant"]
     bus_cfg = with_faults(
         bus_config_from_args(args), rules, args.fault_seed, out / "faults_plant.json"
     )
@@ -459,7 +459,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
         record_samples=args.record_samples,
     )
     out_dir = Path(args.out) if args.out else None
-    rules = [r for r in parse_faults(args.faults) if r.node == "controller"]
+    rules = [r for r in parse_faults(args.faults, senders_for(codec)) if r.node == "controller"]
     bus_cfg = with_faults(
         bus_config_from_args(args),
         rules,
