@@ -6,6 +6,7 @@ Sub-commands:
   sweep       tracking error versus controller rate, and the observer's spectral radii
   jitter      timing benchmark of the real-time loop (timing.json, histograms)
   campaign    fault campaign: injected faults, detection, safe states (campaign.json)
+  montecarlo  robustness study over plant variants, local cores or a Dask cluster
   plant       the plant emulator process alone (the rig's stand-in, time master)
   controller  the controller process alone (point it at an emulator or a real rig)
 """
@@ -298,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     run_mod.add_run_options(p)
     campaign_mod.add_campaign_options(p)
     p.set_defaults(func=campaign_mod.cmd_campaign, duration_s=4.0, out="out/campaign")
+
+    from hil import montecarlo as montecarlo_mod
+
+    montecarlo_mod.add_montecarlo_parser(sub)
 
     p = sub.add_parser(
         "plant",
