@@ -753,7 +753,8 @@ def _wait_lockstep(
             emu.first_seen.setdefault("sensor_retransmission", k * emu.period_s)
             sample = k % 65536
             repeats = emu._expected_repeats
-            repeats[sample] = repeats.get(sample, 0) + 1
+            # each message of the command group comes again once
+            repeats[sample] = repeats.get(sample, 0) + len(emu.codec.messages("command"))
             while len(repeats) > 64:
                 del repeats[next(iter(repeats))]
             for f in emu.retransmit_frames():

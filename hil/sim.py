@@ -28,7 +28,7 @@ from plant_emulator.errors import InvalidInput, ParameterError
 from plant_emulator.hydraulics import params_array
 from plant_emulator.integrator import IntegratorSettings
 from plant_emulator.model import MODELS, N_POWER, POWER_INDEX, PlantModel
-from plant_emulator.params import BAR, PlantParams
+from plant_emulator.params import BAR, PlantParams, RigParams
 
 Quantiser = Callable[[float], float]
 Actuator = Callable[[float, float], tuple[float, float]]
@@ -49,6 +49,7 @@ class Scenario:
     integrator: IntegratorSettings = field(default_factory=IntegratorSettings)
     initial_supply_pressure_pa: float = 50.0 * BAR
     initial_position_m: float = 0.0
+    rig: RigParams = field(default_factory=RigParams)  # delays and sensor (ideal by default)
 
     def __post_init__(self) -> None:
         if self.plant_model not in MODELS:
@@ -73,6 +74,16 @@ class Scenario:
     @property
     def model(self) -> PlantModel:
         return MODELS[self.plant_model]
+
+    def rig_array(self) -> NDArray[np.float64]:
+        """The rig as the compiled loop takes it (see :func:`run_samples`)."""
+        n_sub = self.integrator.substeps(self.period_s)
+        q1, q2 = self.rig.delay_substeps(self.period_s, n_sub)
+        r = self.rig
+        return np.array(
+            [q1, q2, r.sensor_noise_m, r.sensor_quantum_m, r.sensor_seed, 0.0, self.plant.u2_min_v],
+            dtype=np.float64,
+        )
 
     @property
     def metric_window_s(self) -> tuple[float, float]:
@@ -271,8 +282,45 @@ def quantise(value: float, q: NDArray[np.float64]) -> float:
 
 #: Columns of the compiled loop's record, in order.
 _REC = ("t_s", "yd_m", "y_meas_m", "u1_v", "u2_v")
-_REC_STATE = len(_REC)  # then the plant state (up to 5), then the estimate z (5)
-_REC_COLS = _REC_STATE + 10
+_REC_STATE = len(_REC)  # then the plant state (7 slots), then the estimate z (5)
+_REC_Z = _REC_STATE + plant_kernels.N_STATE
+_REC_COLS = _REC_Z + 5
+
+
+@njit(cache=True, error_model="numpy")
+def interval_segments(
+    k: int,
+    n_sub: int,
+    q1: int,
+    q2: int,
+    u_hist: NDArray[np.float64],
+    u1_init: float,
+    u2_init: float,
+    bounds: NDArray[np.int64],
+    u1s: NDArray[np.float64],
+    u2s: NDArray[np.float64],
+) -> int:
+    """The command segments of interval k when the command of sample i acts from sub-step
+    i n_sub + q (per channel): returns their number (1..3) into bounds/u1s/u2s."""
+    m1, j1 = q1 // n_sub, q1 % n_sub
+    m2, j2 = q2 // n_sub, q2 % n_sub
+    bounds[0] = 0
+    n = 1
+    if j1 > 0:
+        bounds[n] = j1
+        n += 1
+    if j2 > 0 and j2 != j1:
+        bounds[n] = j2
+        n += 1
+    if n == 3 and bounds[2] < bounds[1]:
+        bounds[1], bounds[2] = bounds[2], bounds[1]
+    for seg in range(n):
+        j = bounds[seg]
+        i1 = k - m1 - (1 if j < j1 else 0)
+        i2 = k - m2 - (1 if j < j2 else 0)
+        u1s[seg] = u_hist[i1, 0] if i1 >= 0 else u1_init
+        u2s[seg] = u_hist[i2, 1] if i2 >= 0 else u2_init
+    return n
 
 
 @njit(cache=True, error_model="numpy")
@@ -291,18 +339,32 @@ def run_samples(
     period: float,
     n_sub: int,
     quant: NDArray[np.float64],
+    rig: NDArray[np.float64],
     observer: bool,
     rec: NDArray[np.float64],
+    applied: NDArray[np.float64],
 ) -> int:
-    """Samples k0..k1-1 of the offline closed loop, compiled whole: measure (through the wire's
-    resolution), control step, record, integrate the period with the command held.
+    """Samples k0..k1-1 of the offline closed loop, compiled whole: measure (the sensor, then
+    the wire's resolution), control step, record, integrate the period with the commands in
+    force (each delayed as the rig says).
 
-    Returns -1, or the first sample whose measurement was not finite (the loop stops there)."""
+    ``rig`` = (u1 delay in sub-steps, u2 delay in sub-steps, sensor noise m, sensor quantum m,
+    seed, u1 before any command, u2 before any command). ``applied[k]`` gets the commands in
+    force at the end of interval k. Returns -1, or the first sample whose measurement was not
+    finite (the loop stops there)."""
     h = period / n_sub
     n_state = x.shape[0]
+    q1 = int(rig[0])
+    q2 = int(rig[1])
+    seed = int(rig[4])
+    bounds = np.zeros(4, dtype=np.int64)
+    u1s = np.zeros(4)
+    u2s = np.zeros(4)
+    hist = rec[:, 3:5]
     for k in range(k0, k1):
         t = k * period
-        y_meas = quantise(x[0], quant[0])
+        y_sensor = plant_kernels.sensor_reading(x[0], k, rig[2], rig[3], seed)
+        y_meas = quantise(y_sensor, quant[0])
         if not math.isfinite(y_meas):
             return k
         yd, yd1, yd2, yd3 = reference_kernel(tr, t)
@@ -318,8 +380,20 @@ def run_samples(
             rec[k, 5 + i] = x[i]
         if observer:
             for i in range(5):
-                rec[k, 10 + i] = cs[ctrl_kernels.S_Z + i]
-        plant_kernels.advance_substeps(model, t, 0, n_sub, x, u1, u2, pp, h, energy)
+                rec[k, 12 + i] = cs[ctrl_kernels.S_Z + i]
+        if q1 == 0 and q2 == 0:
+            plant_kernels.advance_substeps(model, t, 0, n_sub, x, u1, u2, pp, h, energy)
+            applied[k, 0] = u1
+            applied[k, 1] = u2
+            continue
+        n_seg = interval_segments(k, n_sub, q1, q2, hist, rig[5], rig[6], bounds, u1s, u2s)
+        for seg in range(n_seg):
+            j1 = bounds[seg + 1] if seg + 1 < n_seg else n_sub
+            plant_kernels.advance_substeps(
+                model, t, bounds[seg], j1, x, u1s[seg], u2s[seg], pp, h, energy
+            )
+        applied[k, 0] = u1s[n_seg - 1]
+        applied[k, 1] = u2s[n_seg - 1]
     return -1
 
 
@@ -358,6 +432,8 @@ def simulate(
     cp, cc, co, cs = ctrl.arrays
     tr = trajectory_array(scenario.trajectory)
     quant = (quantisation or Quantisation.none()).table
+    rig = scenario.rig_array()
+    applied = np.full((n, 2), np.nan)
     observer = ctrl.observer is not None
     chunks = 20 if progress is not None else 1
     bounds = np.linspace(0, n, chunks + 1).round().astype(int)
@@ -378,8 +454,10 @@ def simulate(
                 period,
                 n_sub,
                 quant,
+                rig,
                 observer,
                 rec,
+                applied,
             )
             if bad >= 0:
                 raise InvalidInput(
@@ -402,19 +480,23 @@ def simulate(
             rec,
             progress,
             observer,
+            rig,
+            applied,
         )
     recorder = PlantRecorder(n, model, params, config)
     recorder.t[:] = rec[:, 0]
     recorder.states[:] = rec[:, _REC_STATE : _REC_STATE + model.n_state]
-    recorder.u[:] = rec[:, 3:5]
+    recorder.u[:] = (
+        applied  # what acted (the emulator's convention: in force at the interval's end)
+    )
     ccols = {
         "yd_m": rec[:, 1].copy(),
         "y_meas_m": rec[:, 2].copy(),
-        **{name: rec[:, 10 + i].copy() for i, name in enumerate(CONTROLLER_SERIES[2:])},
+        **{name: rec[:, _REC_Z + i].copy() for i, name in enumerate(CONTROLLER_SERIES[2:])},
     }
     diverged_at: float | None = None
     if observer:
-        bad_rows = np.flatnonzero(~np.all(np.isfinite(rec[:, 10:15]), axis=1))
+        bad_rows = np.flatnonzero(~np.all(np.isfinite(rec[:, _REC_Z : _REC_Z + 5]), axis=1))
         if bad_rows.size:
             diverged_at = float(rec[bad_rows[0], 0])
     names = list(POWER_INDEX)
@@ -443,6 +525,8 @@ def _python_loop(
     rec: NDArray[np.float64],
     progress: Callable[[float], None] | None,
     observer: bool,
+    rig: NDArray[np.float64],
+    applied: NDArray[np.float64],
 ) -> None:
     """The loop of :func:`run_samples` in Python, for Python hooks and custom trajectories."""
     n = rec.shape[0]
@@ -450,9 +534,13 @@ def _python_loop(
     every = max(1, n // 20)
     n_state = x.shape[0]
     s = ctrl.arrays[3]
+    bounds = np.zeros(4, dtype=np.int64)
+    u1s = np.zeros(4)
+    u2s = np.zeros(4)
     for k in range(n):
         t = k * period
-        y_meas = measure(float(x[0])) if measure is not None else float(quantise(x[0], quant[0]))
+        y = float(plant_kernels.sensor_reading(x[0], k, rig[2], rig[3], int(rig[4])))
+        y_meas = measure(y) if measure is not None else float(quantise(y, quant[0]))
         u1, u2 = ctrl.step(t, y_meas)
         if actuate is not None:
             u1, u2 = actuate(u1, u2)
@@ -461,7 +549,15 @@ def _python_loop(
         rec[k, 0:5] = (t, ctrl.trajectory.reference(t)[0], y_meas, u1, u2)
         rec[k, 5 : 5 + n_state] = x
         if observer:
-            rec[k, 10:15] = s[ctrl_kernels.S_Z : ctrl_kernels.S_Z + 5]
-        plant_kernels.advance_substeps(model.model_id, t, 0, n_sub, x, u1, u2, pp, h, energy)
+            rec[k, _REC_Z : _REC_Z + 5] = s[ctrl_kernels.S_Z : ctrl_kernels.S_Z + 5]
+        n_seg = interval_segments(
+            k, n_sub, int(rig[0]), int(rig[1]), rec[:, 3:5], rig[5], rig[6], bounds, u1s, u2s
+        )
+        for seg in range(n_seg):
+            j1 = int(bounds[seg + 1]) if seg + 1 < n_seg else n_sub
+            plant_kernels.advance_substeps(
+                model.model_id, t, int(bounds[seg]), j1, x, u1s[seg], u2s[seg], pp, h, energy
+            )
+        applied[k] = (u1s[n_seg - 1], u2s[n_seg - 1])
         if progress is not None and (k + 1) % every == 0:
             progress((k + 1) / n)

@@ -48,7 +48,12 @@ D1_AMP = 22  # d1 = D1_AMP sin(D1_OMEGA t), m/s^2
 D1_OMEGA = 23
 D2_AMP = 24  # d2 = D2_AMP sin(D2_OMEGA t), m/s^3
 D2_OMEGA = 25
-N_PARAMS = 26
+SPOOL_WN = 26  # spool natural frequency, rad/s (0: no spool dynamics)
+SPOOL_ZETA = 27
+SPOOL_RATE = 28  # V/s
+SPOOL_DEADBAND = 29  # V
+PRV_RATE = 30  # Pa/s
+N_PARAMS = 31
 
 #: PlantParams field (or disturbance field) behind each index, in order.
 _FIELDS = (
@@ -82,6 +87,13 @@ _DISTURBANCE_FIELDS = ("d1_amp_mps2", "d1_omega_radps", "d2_amp_mps3", "d2_omega
 def _cached_array(p: PlantParams) -> NDArray[np.float64]:
     values = [float(getattr(p, f)) for f in _FIELDS]
     values += [float(getattr(p.disturbance, f)) for f in _DISTURBANCE_FIELDS]
+    values += [
+        2.0 * math.pi * p.spool_bandwidth_hz,
+        p.spool_damping,
+        p.spool_rate_limit_v_per_s,
+        p.spool_deadband_v,
+        p.prv_rate_limit_pa_per_s,
+    ]
     arr = np.array(values, dtype=np.float64)
     arr.setflags(write=False)
     return arr
@@ -108,6 +120,22 @@ def u2_for_pressure_v(p: NDArray[np.float64], ps_pa: float) -> float:
     if ps_pa != ps_pa:  # NaN: never command a pressure nobody computed
         return p[U2_MIN]
     return min(max(ps_pa / p[KRV], p[U2_MIN]), p[U2_MAX])
+
+
+@njit(cache=True, error_model="numpy")
+def spool_opening(p: NDArray[np.float64], xs_v: float) -> float:
+    """The opening the flow sees for a spool at xs (V of command): saturated at the stroke,
+    nothing inside the deadband (overlap)."""
+    lim = p[U1_LIM]
+    x = min(max(xs_v, -lim), lim)
+    db = p[SPOOL_DEADBAND]
+    if db <= 0.0:
+        return x
+    if x > db:
+        return x - db
+    if x < -db:
+        return x + db
+    return 0.0
 
 
 @njit(cache=True, error_model="numpy")

@@ -42,14 +42,20 @@ from plant_emulator.hydraulics import (
     MASS,
     P_MIN,
     PR,
+    PRV_RATE,
     PRV_TAU,
     Q_PUMP,
+    SPOOL_RATE,
+    SPOOL_WN,
+    SPOOL_ZETA,
+    U1_LIM,
     V01,
     V02,
     Y_MAX,
     Y_MIN,
     g_functions,
     orifice_flow,
+    spool_opening,
     supply_command_pa,
 )
 
@@ -58,29 +64,12 @@ REDUCED_ID = 1
 N_POWER = 15
 I_SUPPLY_FLOW = 14  # index of Qs among the power terms
 Array = NDArray[np.float64]
-#: What a right-hand side returns: 5 state derivatives, then the 15 power terms.
+N_STATE = 7  # state slots: the model's 5 (the reduced model leaves slot 4 unused), the spool's 2
+#: What a right-hand side returns: 7 state derivatives, then the 15 power terms.
 Derivative = tuple[
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-    float,
-]
+    float, float, float, float, float, float, float, float, float, float, float,
+    float, float, float, float, float, float, float, float, float, float, float,
+]  # fmt: skip
 
 
 @njit(cache=True, error_model="numpy")
@@ -94,6 +83,33 @@ def _end_stop_force(p: Array, y: float, v: float) -> float:
 
 
 @njit(cache=True, error_model="numpy")
+def spool(p: Array, xs: float, vs: float, u1: float) -> tuple[float, float, float]:
+    """(opening the flow sees, d xs/dt, d vs/dt) of the PDV spool driven by the command u1.
+
+    Without spool dynamics (SPOOL_WN == 0) the opening is the command itself (through the
+    deadband) and the spool states stay put."""
+    wn = p[SPOOL_WN]
+    if wn <= 0.0:
+        return spool_opening(p, u1), 0.0, 0.0
+    acc = wn * wn * (u1 - xs) - 2.0 * p[SPOOL_ZETA] * wn * vs
+    rate = p[SPOOL_RATE]
+    if (vs >= rate and acc > 0.0) or (vs <= -rate and acc < 0.0):
+        acc = 0.0  # at the rate limit: the spool moves no faster
+    return spool_opening(p, xs), vs, acc
+
+
+@njit(cache=True, error_model="numpy")
+def prv_rate(p: Array, ps_state: float, u2: float) -> float:
+    """d ps/dt of the lagged PRV (0 for the static one), rate limited."""
+    tau = p[PRV_TAU]
+    if not tau > 0.0:
+        return 0.0
+    d = (supply_command_pa(p, u2) - ps_state) / tau
+    r = p[PRV_RATE]
+    return min(max(d, -r), r)
+
+
+@njit(cache=True, error_model="numpy")
 def physical_rhs(
     d1: float,
     d2: float,
@@ -102,17 +118,21 @@ def physical_rhs(
     p1: float,
     p2: float,
     ps_state: float,
-    u1: float,
+    xs: float,
+    vs: float,
+    u1_cmd: float,
     u2: float,
     p: Array,
 ) -> Derivative:
-    """Physical model (paper eqs 1-6): d/dt of (y, v, p1, p2, ps), then the 15 power terms.
+    """Physical model (paper eqs 1-6): d/dt of (y, v, p1, p2, ps, spool xs, spool vs), then the
+    15 power terms.
 
-    ``d1`` (m/s^2) and ``d2`` (m/s^3) are the disturbances at this instant (:func:`disturbance`)."""
-    tau = p[PRV_TAU]
-    if tau > 0.0:
+    ``d1`` (m/s^2) and ``d2`` (m/s^3) are the disturbances at this instant (:func:`disturbance`);
+    ``u1_cmd`` drives the spool, whose opening ``u1`` drives the orifices."""
+    u1, dxs, dvs = spool(p, xs, vs, u1_cmd)
+    if p[PRV_TAU] > 0.0:
         ps = ps_state
-        dps = (supply_command_pa(p, u2) - ps) / tau
+        dps = prv_rate(p, ps_state, u2)
     else:
         ps = supply_command_pa(p, u2)
         dps = 0.0
@@ -172,6 +192,8 @@ def physical_rhs(
         dp1,
         dp2,
         dps,
+        dxs,
+        dvs,
         ps,
         ps * p[Q_PUMP],
         ps * qs - pr * qr,
@@ -210,12 +232,15 @@ def reduced_rhs(
     x3: float,
     ps_state: float,
     unused: float,
-    u1: float,
+    xs: float,
+    vs: float,
+    u1_cmd: float,
     u2: float,
     p: Array,
 ) -> Derivative:
     """Reduced model (paper eqs 10-11, /A1 typo removed): d/dt of (y, v, x3, ps), a zero for the
-    unused fifth slot, then the 15 power terms."""
+    unused fifth slot, the spool's two, then the 15 power terms."""
+    u1, dxs, dvs = spool(p, xs, vs, u1_cmd)
     p1, p2, ps = reduced_pressures(x3, ps_state, u2, p)
     a1 = p[A1]
     a2 = p[A2]
@@ -256,13 +281,14 @@ def reduced_rhs(
         overflow = 0.0
         deficit = -ps * spare
     leak = p[CT] * (p1 - p2)
-    tau = p[PRV_TAU]
     return (
         v,
         -b / m * v + x3 + f_stop / m + d1,
         g1u + phi2 + d2,
-        (supply_command_pa(p, u2) - ps_state) / tau if tau > 0.0 else 0.0,
+        prv_rate(p, ps_state, u2),
         0.0,
+        dxs,
+        dvs,
         ps,
         ps * p[Q_PUMP],
         ps * qs - pr * qr,
@@ -299,23 +325,27 @@ def rhs(
     x2: float,
     x3: float,
     x4: float,
+    x5: float,
+    x6: float,
     u1: float,
     u2: float,
     p: Array,
 ) -> Derivative:
-    """Right-hand side of ``model`` (PHYSICAL_ID or REDUCED_ID) at the state (x0..x4; the reduced
-    model's state is (y, v, x3, ps, unused)) with the disturbances (d1, d2) of that instant:
-    5 derivatives, then the 15 power terms."""
+    """Right-hand side of ``model`` (PHYSICAL_ID or REDUCED_ID) at the state (x0..x6: the
+    model's five, the reduced model's being (y, v, x3, ps, unused), then the spool's position
+    and velocity) with the disturbances (d1, d2) of that instant: 7 derivatives, then the 15
+    power terms."""
     if model == PHYSICAL_ID:
-        return physical_rhs(d1, d2, x0, x1, x2, x3, x4, u1, u2, p)
-    return reduced_rhs(d1, d2, x0, x1, x2, x3, x4, u1, u2, p)
+        return physical_rhs(d1, d2, x0, x1, x2, x3, x4, x5, x6, u1, u2, p)
+    return reduced_rhs(d1, d2, x0, x1, x2, x3, x4, x5, x6, u1, u2, p)
 
 
 @njit(cache=True, error_model="numpy")
 def project(
     model: int, x0: float, x1: float, x2: float, x3: float, x4: float, u2: float, p: Array
 ) -> tuple[float, float, float, float, float]:
-    """State constraints after a step: cavitation floor, algebraic ps of the static PRV."""
+    """State constraints of the model's slots after a step: cavitation floor, algebraic ps of the
+    static PRV (the spool's are in :func:`project_spool`)."""
     static = not p[PRV_TAU] > 0.0
     pmin = p[P_MIN]
     if model == PHYSICAL_ID:
@@ -329,6 +359,21 @@ def project(
         scale = p[A1] / p[MASS]
         x2 = min(max(x2, lo * scale), hi * scale)
     return x0, x1, x2, ps, x4
+
+
+@njit(cache=True, error_model="numpy")
+def project_spool(p: Array, xs: float, vs: float) -> tuple[float, float]:
+    """The spool's mechanical limits: its stroke (the command range) and its rate limit."""
+    if p[SPOOL_WN] <= 0.0:
+        return xs, vs
+    lim = p[U1_LIM]
+    r = p[SPOOL_RATE]
+    vs = min(max(vs, -r), r)
+    if xs > lim:
+        return lim, min(vs, 0.0)
+    if xs < -lim:
+        return -lim, max(vs, 0.0)
+    return xs, vs
 
 
 @njit(cache=True, error_model="numpy")
@@ -354,6 +399,8 @@ def advance_substeps(
     a2 = x[2]
     a3 = x[3]
     a4 = x[4] if n > 4 else 0.0
+    a5 = x[5] if n > 6 else 0.0
+    a6 = x[6] if n > 6 else 0.0
     half = 0.5 * h
     s = h / 6.0
     # The disturbances on the half-step grid t0 + j0 h + i h/2 by rotation: 8 trigonometric
@@ -382,7 +429,7 @@ def advance_substeps(
         s2, c2 = s2 * r2c + c2 * r2s, c2 * r2c - s2 * r2s
         ea = amp1 * s1  # the end point is the next sub-step's start
         eb = amp2 * s2
-        k1 = rhs(model, da, db, a0, a1, a2, a3, a4, u1, u2, p)
+        k1 = rhs(model, da, db, a0, a1, a2, a3, a4, a5, a6, u1, u2, p)
         k2 = rhs(
             model,
             ma,
@@ -392,6 +439,8 @@ def advance_substeps(
             a2 + half * k1[2],
             a3 + half * k1[3],
             a4 + half * k1[4],
+            a5 + half * k1[5],
+            a6 + half * k1[6],
             u1,
             u2,
             p,
@@ -405,6 +454,8 @@ def advance_substeps(
             a2 + half * k2[2],
             a3 + half * k2[3],
             a4 + half * k2[4],
+            a5 + half * k2[5],
+            a6 + half * k2[6],
             u1,
             u2,
             p,
@@ -418,6 +469,8 @@ def advance_substeps(
             a2 + h * k3[2],
             a3 + h * k3[3],
             a4 + h * k3[4],
+            a5 + h * k3[5],
+            a6 + h * k3[6],
             u1,
             u2,
             p,
@@ -425,7 +478,7 @@ def advance_substeps(
         da = ea
         db = eb
         for i in range(N_POWER):
-            energy[i] = energy[i] + s * (k1[5 + i] + 2.0 * (k2[5 + i] + k3[5 + i]) + k4[5 + i])
+            energy[i] = energy[i] + s * (k1[7 + i] + 2.0 * (k2[7 + i] + k3[7 + i]) + k4[7 + i])
         a0, a1, a2, a3, a4 = project(
             model,
             a0 + s * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]),
@@ -436,12 +489,20 @@ def advance_substeps(
             u2,
             p,
         )
+        a5, a6 = project_spool(
+            p,
+            a5 + s * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]),
+            a6 + s * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6]),
+        )
     x[0] = a0
     x[1] = a1
     x[2] = a2
     x[3] = a3
     if n > 4:
         x[4] = a4
+    if n > 6:
+        x[5] = a5
+        x[6] = a6
 
 
 @njit(cache=True, error_model="numpy")
@@ -518,8 +579,10 @@ def outputs(
 ) -> tuple[float, float, float, float, float, float]:
     """(p1, p2, ps, x3 = (p1 A1 - p2 A2)/m, dx3/dt, supply flow Qs) at (t, x, u)."""
     x4 = x[4] if x.shape[0] > 4 else 0.0
+    x5 = x[5] if x.shape[0] > 6 else 0.0
+    x6 = x[6] if x.shape[0] > 6 else 0.0
     d1, d2 = disturbance(p, t)
-    d = rhs(model, d1, d2, x[0], x[1], x[2], x[3], x4, u1, u2, p)
+    d = rhs(model, d1, d2, x[0], x[1], x[2], x[3], x4, x5, x6, u1, u2, p)
     a1 = p[A1]
     a2 = p[A2]
     m = p[MASS]
@@ -531,7 +594,7 @@ def outputs(
     else:
         p1, p2, ps = reduced_pressures(x[2], x[3], u2, p)
         x3_rate = d[2]
-    return p1, p2, ps, (p1 * a1 - p2 * a2) / m, x3_rate, d[5 + I_SUPPLY_FLOW]
+    return p1, p2, ps, (p1 * a1 - p2 * a2) / m, x3_rate, d[7 + I_SUPPLY_FLOW]
 
 
 @njit(cache=True, error_model="numpy")
@@ -554,3 +617,32 @@ def record_outputs(model: int, t: Array, states: Array, u: Array, p: Array, out:
         out[k, 4] = x3_rate
         out[k, 5], out[k, 6] = disturbance(p, t[k])
         out[k, 7] = qs
+
+
+@njit(cache=True, error_model="numpy")
+def _splitmix64(z: np.uint64) -> np.uint64:
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True, error_model="numpy")
+def sample_gauss(seed: int, k: int) -> float:
+    """A standard normal draw that is a pure function of (seed, k): counter-based (splitmix64
+    and Box-Muller), so that any process reproduces the sensor noise of sample k."""
+    a = _splitmix64(np.uint64(seed) * np.uint64(0x100000001B3) + np.uint64(2 * k))
+    b = _splitmix64(a ^ np.uint64(2 * k + 1))
+    u1 = (float(a >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+    u2 = float(b >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+@njit(cache=True, error_model="numpy")
+def sensor_reading(y: float, k: int, noise_m: float, quantum_m: float, seed: int) -> float:
+    """What the position sensor reports for the true position y at sample k (see RigParams)."""
+    if noise_m > 0.0:
+        y = y + noise_m * sample_gauss(seed, k)
+    if quantum_m > 0.0:
+        y = np.rint(y / quantum_m) * quantum_m
+    return y

@@ -64,37 +64,43 @@ POWER_TERMS: tuple[str, ...] = (
 N_POWER = len(POWER_TERMS)
 POWER_INDEX = {name: i for i, name in enumerate(POWER_TERMS)}
 assert N_POWER == kernels.N_POWER and POWER_INDEX["supply_flow"] == kernels.I_SUPPLY_FLOW
+N_STATE = kernels.N_STATE
 
 Rhs = Callable[[float, Sequence[float], Input, PlantParams], tuple[State, State]]
 
 __all__ = ["orifice_flow"]
 
 
-def _state5(x: Sequence[float]) -> tuple[float, float, float, float, float]:
-    v = [float(a) for a in x]
-    return v[0], v[1], v[2], v[3], v[4] if len(v) > 4 else 0.0
+def _state7(x: Sequence[float]) -> tuple[float, float, float, float, float, float, float]:
+    v = [float(a) for a in x] + [0.0] * (7 - len(x))
+    return v[0], v[1], v[2], v[3], v[4], v[5], v[6]
 
 
-def _rhs(model_id: int, n: int) -> Rhs:
+def _rhs(model_id: int) -> Rhs:
     def rhs(t: float, x: Sequence[float], u: Input, p: PlantParams) -> tuple[State, State]:
         arr = params_array(p)
         d1, d2 = kernels.disturbance(arr, float(t))
-        d = kernels.rhs(model_id, d1, d2, *_state5(x), float(u[0]), float(u[1]), arr)
-        return tuple(float(v) for v in d[:n]), tuple(float(v) for v in d[5:])
+        d = kernels.rhs(model_id, d1, d2, *_state7(x), float(u[0]), float(u[1]), arr)
+        return tuple(float(v) for v in d[:N_STATE]), tuple(float(v) for v in d[N_STATE:])
 
     return rhs
 
 
-#: Physical model (eqs 1-6): derivative of (y, v, p1, p2, ps) and the power terms.
-physical_rhs = _rhs(kernels.PHYSICAL_ID, 5)
-#: Reduced model (eqs 10-11, /A1 typo removed): derivative of (y, v, x3, ps) and the power terms.
-reduced_rhs = _rhs(kernels.REDUCED_ID, 4)
+#: Physical model (eqs 1-6): derivative of (y, v, p1, p2, ps, spool xs, spool vs) and the
+#: power terms.
+physical_rhs = _rhs(kernels.PHYSICAL_ID)
+#: Reduced model (eqs 10-11, /A1 typo removed): derivative of (y, v, x3, ps, -, spool xs,
+#: spool vs) and the power terms.
+reduced_rhs = _rhs(kernels.REDUCED_ID)
 
 
 def _project(model_id: int) -> Callable[[Sequence[float], Input, PlantParams], State]:
     def project(x: Sequence[float], u: Input, p: PlantParams) -> State:
-        out = kernels.project(model_id, *_state5(x), float(u[1]), params_array(p))
-        return tuple(float(v) for v in out[: len(x)])
+        arr = params_array(p)
+        x7 = _state7(x)
+        out = kernels.project(model_id, *x7[:5], float(u[1]), arr)
+        xs, vs = kernels.project_spool(arr, x7[5], x7[6])
+        return (*(float(v) for v in out), float(xs), float(vs))
 
     return project
 
@@ -103,16 +109,10 @@ physical_project = _project(kernels.PHYSICAL_ID)
 reduced_project = _project(kernels.REDUCED_ID)
 
 
-def supply_pressure_pa(x: Sequence[float], u: Input, p: PlantParams) -> float:
-    """Supply pressure the valve sees: algebraic (static PRV) or the lagged state."""
-    if p.prv_time_constant_s > 0.0:
-        return x[-1]
-    return p.supply_pressure_command_pa(u[1])
-
-
 def physical_pressures(x: Sequence[float], u: Input, p: PlantParams) -> tuple[float, float, float]:
-    """(p1, p2, ps) in Pa."""
-    return x[2], x[3], supply_pressure_pa(x, u, p)
+    """(p1, p2, ps) in Pa: ps algebraic (static PRV) or the lagged state."""
+    ps = x[4] if p.prv_time_constant_s > 0.0 else p.supply_pressure_command_pa(u[1])
+    return x[2], x[3], ps
 
 
 def reduced_pressures(x: Sequence[float], u: Input, p: PlantParams) -> tuple[float, float, float]:
@@ -122,13 +122,14 @@ def reduced_pressures(x: Sequence[float], u: Input, p: PlantParams) -> tuple[flo
 
 
 def physical_initial_state(p: PlantParams, ps0_pa: float, y0_m: float = 0.0) -> State:
-    """At rest, pressures balanced per eq 8 with pL = 0 (no net force)."""
+    """At rest, pressures balanced per eq 8 with pL = 0 (no net force), spool centred."""
     p1, p2 = p.balanced_pressures_pa(ps0_pa)
-    return (y0_m, 0.0, p1, p2, ps0_pa)
+    return (y0_m, 0.0, p1, p2, ps0_pa, 0.0, 0.0)
 
 
 def reduced_initial_state(p: PlantParams, ps0_pa: float, y0_m: float = 0.0) -> State:
-    return (y0_m, 0.0, 0.0, ps0_pa)
+    """At rest, zero load pressure, spool centred (slot 4 is unused)."""
+    return (y0_m, 0.0, 0.0, ps0_pa, 0.0, 0.0, 0.0)
 
 
 def g_functions(y: float, p: PlantParams) -> tuple[float, float]:
@@ -164,7 +165,15 @@ class PlantModel:
 PHYSICAL = PlantModel(
     name="physical",
     model_id=kernels.PHYSICAL_ID,
-    state_names=("position_m", "velocity_mps", "p1_pa", "p2_pa", "ps_pa"),
+    state_names=(
+        "position_m",
+        "velocity_mps",
+        "p1_pa",
+        "p2_pa",
+        "ps_pa",
+        "spool_v",
+        "spool_rate_vps",
+    ),
     rhs=physical_rhs,
     project=physical_project,
     pressures=physical_pressures,
@@ -173,7 +182,15 @@ PHYSICAL = PlantModel(
 REDUCED = PlantModel(
     name="reduced",
     model_id=kernels.REDUCED_ID,
-    state_names=("position_m", "velocity_mps", "x3_mps2", "ps_pa"),
+    state_names=(
+        "position_m",
+        "velocity_mps",
+        "x3_mps2",
+        "ps_pa",
+        "unused",
+        "spool_v",
+        "spool_rate_vps",
+    ),
     rhs=reduced_rhs,
     project=reduced_project,
     pressures=reduced_pressures,

@@ -15,10 +15,16 @@ LPM = 1.0e-3 / 60.0  # one litre per minute in m^3/s
 BAR = 1.0e5
 
 
+#: Fields that may be +inf (a limit that does not bind).
+_MAY_BE_INFINITE = frozenset({"spool_rate_limit_v_per_s", "prv_rate_limit_pa_per_s"})
+
+
 def _require_finite(obj: object) -> None:
     for f in fields(obj):  # type: ignore[arg-type]
         value = getattr(obj, f.name)
         numeric = isinstance(value, float | int) and not isinstance(value, bool)
+        if f.name in _MAY_BE_INFINITE and numeric and value == math.inf:
+            continue
         if numeric and not math.isfinite(value):
             raise ParameterError(f"{type(obj).__name__}.{f.name} must be finite, got {value!r}")
 
@@ -102,6 +108,17 @@ class PlantParams:
     # Fixed-displacement pump feeding the PRV (paper Section 6: 5 L/min). Only the energy
     # accounting uses it: overflow = ps*(Qp - Qs) where positive, supply deficit where negative.
     pump_flow_m3ps: float = 5.0 * LPM
+    # PDV spool dynamics (all off by default: the spool follows u1 at once, as in the paper).
+    # Second order from command to spool position (expressed in volts of command):
+    #   xs'' = wn^2 (u1 - xs) - 2 zeta wn xs',  wn = 2 pi spool_bandwidth_hz,
+    # the spool velocity limited to spool_rate_limit_v_per_s (full stroke 10 V in 10/rate s);
+    # flow follows the opening sign(xs) max(|xs| - deadband, 0) (overlap: no flow inside it).
+    spool_bandwidth_hz: float = 0.0  # 0: no spool dynamics
+    spool_damping: float = 0.7
+    spool_rate_limit_v_per_s: float = math.inf
+    spool_deadband_v: float = 0.0
+    # PRV: ps changes no faster than this (with the lag prv_time_constant_s > 0 only)
+    prv_rate_limit_pa_per_s: float = math.inf
     disturbance: DisturbanceParams = field(default_factory=DisturbanceParams)
 
     def __post_init__(self) -> None:
@@ -129,7 +146,19 @@ class PlantParams:
             "end_stop_damping_nspm",
             "tank_pressure_pa",
             "min_pressure_pa",
+            "spool_bandwidth_hz",
+            "spool_deadband_v",
         )
+        _require_positive(
+            self, "spool_damping", "spool_rate_limit_v_per_s", "prv_rate_limit_pa_per_s"
+        )
+        if self.spool_bandwidth_hz > 0.0 and self.spool_bandwidth_hz > 2000.0:
+            raise ParameterError(
+                "spool_bandwidth_hz above 2 kHz is stiffer than the 100 us integrator resolves; "
+                "use 0 (no spool dynamics) instead"
+            )
+        if self.spool_deadband_v >= self.u1_limit_v:
+            raise ParameterError("spool_deadband_v must be below u1_limit_v")
         if not self.u2_max_v > self.u2_min_v:
             raise ParameterError(
                 f"u2 range must satisfy u2_min_v < u2_max_v, got [{self.u2_min_v}, {self.u2_max_v}]"
@@ -167,3 +196,48 @@ class PlantParams:
         """Chamber pressures at rest with zero load pressure (paper eq 8 with pL = 0)."""
         n = self.area_ratio
         return (n * ps_pa / (1.0 + n), ps_pa / (1.0 + n))
+
+
+@dataclass(frozen=True, slots=True)
+class RigParams:
+    """What a real valve/sensor network adds to the plant, besides the valve dynamics in
+    :class:`PlantParams` (spool, PRV lag and rate). All off by default: the paper's idealisation.
+
+    * Command transport delay, per command: a command that would act at time t acts at
+      t + delay_samples * T + delay_s (a CANopen valve in SYNC mode applies its setpoint at the
+      next SYNC: delay_samples = 1 on both). The time is quantised up to an integrator sub-step.
+    * The sensor: white Gaussian noise of standard deviation sensor_noise_m (deterministic: a
+      function of sensor_seed and the sample index, so offline and HIL see the same noise), then
+      quantisation to sensor_quantum_m (0: none), before the wire's own resolution.
+    """
+
+    u1_delay_samples: int = 0
+    u2_delay_samples: int = 0
+    u1_delay_s: float = 0.0
+    u2_delay_s: float = 0.0
+    sensor_noise_m: float = 0.0
+    sensor_quantum_m: float = 0.0
+    sensor_seed: int = 0
+
+    def __post_init__(self) -> None:
+        _require_finite(self)
+        for name in ("u1_delay_samples", "u2_delay_samples", "sensor_seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ParameterError(f"RigParams.{name} must be an integer >= 0, got {v!r}")
+        _require_nonnegative(self, "u1_delay_s", "u2_delay_s", "sensor_noise_m", "sensor_quantum_m")
+
+    def delay_substeps(self, period_s: float, n_sub: int) -> tuple[int, int]:
+        """(u1, u2) delays in integrator sub-steps of h = period_s / n_sub."""
+        h = period_s / n_sub
+        return (
+            self.u1_delay_samples * n_sub + math.ceil(self.u1_delay_s / h - 1e-9),
+            self.u2_delay_samples * n_sub + math.ceil(self.u2_delay_s / h - 1e-9),
+        )
+
+    @property
+    def ideal(self) -> bool:
+        return self == RigParams()
+
+
+IDEAL_RIG = RigParams()

@@ -42,7 +42,7 @@ def test_balanced_pressures_give_zero_force() -> None:
 @pytest.mark.parametrize("u1", [3.0, -3.0])
 def test_flow_directions_and_signs(u1: float) -> None:
     x0 = PHYSICAL.initial_state(QUIET, 50 * BAR)
-    (_, _, dp1, dp2, _), w = physical_rhs(0.0, x0, (u1, U2_50BAR), QUIET)
+    (_, _, dp1, dp2, *_), w = physical_rhs(0.0, x0, (u1, U2_50BAR), QUIET)
     # Positive u1 connects supply to chamber 1 and chamber 2 to tank: p1 rises, p2 falls.
     assert math.copysign(1.0, dp1) == math.copysign(1.0, u1)
     assert math.copysign(1.0, dp2) == -math.copysign(1.0, u1)
