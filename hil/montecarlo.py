@@ -902,7 +902,7 @@ class DaskExecutor(Executor):
                 n_workers=workers,
                 threads_per_worker=1,
                 processes=True,
-                dashboard_address=None,
+                dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
                 silence_logs=logging.ERROR,
             )
             self._client = Client(self._cluster)
@@ -973,6 +973,10 @@ def make_executor(
 
 
 # --------------------------------------------------------------------------- storage
+
+
+def _null_if_nan(v: Any) -> Any:
+    return None if isinstance(v, float) and math.isnan(v) else v
 
 
 def _schema(study: Study) -> Any:
@@ -1047,7 +1051,8 @@ class Store:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pa.Table.from_pylist([dict(r) for r in rows], schema=self.schema)
+        clean = [{k: _null_if_nan(v) for k, v in r.items()} for r in rows]
+        table = pa.Table.from_pylist(clean, schema=self.schema)
         first = min(int(r["variant"]) for r in rows)
         path = self.parts / f"part-{first:07d}-{uuid.uuid4().hex[:8]}.parquet"
         tmp = path.with_suffix(".tmp")
@@ -1107,6 +1112,9 @@ class StudyReport:
     lost_batches: int
     interrupted: bool
     wall_s: float
+    compute_s: float = 0.0  # summed over batches: the simulations and their metrics
+    warm_s_max: float = 0.0  # the slowest worker's kernel compile or load
+    worker_ids: set[str] = field(default_factory=set)
     summary: dict[str, Any] = field(default_factory=dict)
 
 
@@ -1191,6 +1199,7 @@ def _execute(
     try:
         if isinstance(executor, DaskExecutor):
             warm = executor.warm(tasks[0].study, tasks[0].warm_controllers)
+            report.warm_s_max = warm
             if progress:
                 log(f"hil montecarlo: workers ready (kernels loaded in {warm:.1f} s)")
         for _, outcome in executor.run(tasks):
@@ -1200,6 +1209,9 @@ def _execute(
                 continue
             store.write_part(outcome.rows)
             report.simulated_runs += len(outcome.rows)
+            report.compute_s += outcome.compute_s
+            report.warm_s_max = max(report.warm_s_max, outcome.warm_s)
+            report.worker_ids.add(outcome.worker)
             if bar is not None:
                 bar.update(report.simulated_runs / todo_runs)
             if on_batch is not None:
@@ -1362,8 +1374,9 @@ def finalise(
     table = store.read()
     cols = assemble(table, names, variants)
     schema = store.schema.append(pa.field(SAVING, pa.float64()))
-    out_table = pa.table(
-        {f.name: pa.array(cols[f.name], type=f.type) for f in schema}, schema=schema
+    out_table = pa.table(  # NaN (no value: failed run, no OFDC, no divergence) as null
+        {f.name: pa.array(cols[f.name], type=f.type, from_pandas=True) for f in schema},
+        schema=schema,
     )
     pq.write_table(out_table, store.out / "results.parquet")
     pacsv.write_csv(out_table, store.out / "results.csv")
@@ -1385,7 +1398,12 @@ def finalise(
             "simulated": report.simulated_runs,
             "lost_batches": report.lost_batches,
         },
-        "executor": dict(executor),
+        "executor": {
+            **executor,
+            "worker_processes_used": len(report.worker_ids),
+            "compute_s": report.compute_s,
+            "warm_s_max": report.warm_s_max,
+        },
         "settings": {
             "plant": sc.plant_model,
             "rate_hz": sc.rate_hz,
