@@ -31,13 +31,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller import kernels
+from controller.compensation import fill_compensation
 from controller.observer import ExtendedStateObserver, ObserverParams
 from controller.supply_pressure import SupplyPressureParams
 from controller.trajectory import Trajectory, reference_kernel, trajectory_array
 from plant_emulator.errors import InvalidInput, ParameterError
 from plant_emulator.hydraulics import params_array
 from plant_emulator.jit import direct
-from plant_emulator.params import BAR, PlantParams
+from plant_emulator.params import BAR, PlantParams, RigParams
 
 
 def _finite_positive(obj: object, *names: str) -> None:
@@ -90,6 +91,11 @@ class ControllerConfig:
     backstepping: BacksteppingGains = field(default_factory=BacksteppingGains)
     observer: ObserverParams = field(default_factory=ObserverParams)
     supply: SupplyPressureParams = field(default_factory=SupplyPressureParams)
+    # What the controller knows of its rig's timing (the transport delays; the spool and the
+    # PRV lag come from ``model``), and whether its rig-aware variant runs
+    # (docs/rig-compensation.md). With an ideal rig the variant is exactly the paper's design.
+    rig: RigParams = field(default_factory=RigParams)
+    compensation: bool = True
 
 
 class Controller:
@@ -113,7 +119,7 @@ class Controller:
         self.period_s = period_s
         self._p = params_array(config.model)
         self._c = settings_array(self, config, period_s)
-        self._o = np.zeros((5, 8))
+        self._o = np.zeros((5, 14))
         self._s = kernels.new_state()
         self._traj = trajectory_array(trajectory)
         self._step_fn = kernels.step_on_trajectory
@@ -196,9 +202,16 @@ class Controller:
                 self._step_fn = direct(kernels.step_on_trajectory)
             return u1, u2
         yd, yd1, yd2, yd3 = self.trajectory.reference(t_s)
-        u1, u2 = kernels.step(
-            self._p, self._c, self._o, self._s, float(position_m), yd, yd1, yd2, yd3
-        )
+        if self._c[kernels.C_COMP] != 0.0:
+            q = self.trajectory.reference(t_s + self._c[kernels.C_D1] * self.period_s)
+            v = self.trajectory.reference(t_s + self._c[kernels.C_ANTICIP])
+            u1, u2 = kernels.step_compensated(
+                self._p, self._c, self._o, self._s, float(position_m), yd, *q, v[1], v[2]
+            )
+        else:
+            u1, u2 = kernels.step(
+                self._p, self._c, self._o, self._s, float(position_m), yd, yd1, yd2, yd3
+            )
         return float(u1), float(u2)
 
     def estimates(self) -> dict[str, float]:
@@ -247,6 +260,13 @@ def settings_array(
     c[kernels.C_MARGIN] = config.supply.margin_pa
     c[kernels.C_USE_LOAD] = 1.0 if config.supply.use_load_estimate else 0.0
     c[kernels.C_MAX_RATE] = config.supply.max_rate_pa_per_s
+    ideal = (
+        config.rig.u1_delay_samples == 0
+        and config.rig.u2_delay_samples == 0
+        and not (config.model.spool_bandwidth_hz > 0.0 or config.model.prv_time_constant_s > 0.0)
+    )
+    # nothing to compensate on the paper's ideal rig: the variant is the paper's design exactly
+    fill_compensation(c, config.model, config.rig, period_s, config.compensation and not ideal)
     return c
 
 

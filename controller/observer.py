@@ -113,10 +113,11 @@ def discrete_matrices(
 def observer_matrices(
     model: PlantParams, params: ObserverParams, period_s: float
 ) -> tuple[NDArray[np.float64], float]:
-    """The (5, 8) matrix the compiled update takes, and the g2 held inside its linear part.
+    """The (5, 14) matrix the compiled update takes, and the g2 held inside its linear part.
 
-    Row i is (Phi[i, 0:5], G_y[i], G_slope[i], G_f[i]); without the NDO the d1 row and column
-    are zero, so d1 stays exactly 0.
+    Row i is (Phi[i, 0:5], G_y[i], G_slope[i], G_f[i], Phi_ol[i, 0:5], G_f_ol[i]): the observer's
+    update, then its model without the innovation over one sample (the rig compensation's
+    prediction); without the NDO the d1 row and column are zero, so d1 stays exactly 0.
     """
     g2_nominal = g2_g3(model, 0.0)[0] if params.discretisation == "exact" else 0.0
     f, ly = linear_part(model, params, g2_nominal)
@@ -127,11 +128,36 @@ def observer_matrices(
         phi = np.eye(n) + period_s * f
         gy, gs, gf = period_s * ly, np.zeros(n), np.zeros(n)
         gf[2] = period_s
-    o = np.zeros((5, 8))
+    o = np.zeros((5, 14))
     o[:n, :n] = phi
     o[:n, 5] = gy
     o[:n, 6] = gs
     o[:n, 7] = gf
+    # the model alone: the observer's matrix without its gains
+    f_ol, _ = linear_part(
+        model,
+        ObserverParams(
+            epsilon=params.epsilon,
+            alpha=params.alpha,
+            ndo_lambda_s=params.ndo_lambda_s,
+            use_ndo=params.use_ndo,
+            discretisation=params.discretisation,
+        ),
+        g2_nominal,
+    )
+    gains = params.gains
+    f_ol[0, 0] += gains[0]
+    f_ol[1, 0] += gains[1]
+    f_ol[2, 0] += gains[2]
+    f_ol[3, 0] += gains[3]
+    if params.use_ndo:
+        f_ol[4, 0] += gains[1] / params.ndo_lambda_s
+        f_ol[4, :] = 0.0  # d1 is held over the prediction (its rate is an innovation integral)
+    from controller.compensation import open_loop_matrices
+
+    phi_ol, gf_ol = open_loop_matrices(f_ol, period_s)
+    o[:n, 8 : 8 + n] = phi_ol
+    o[:n, 13] = gf_ol
     return o, g2_nominal
 
 

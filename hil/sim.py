@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from controller import kernels as ctrl_kernels
 from controller.controllers import Controller, ControllerConfig, make_controller
-from controller.trajectory import Sine, Trajectory, reference_kernel, trajectory_array
+from controller.trajectory import Sine, Trajectory, trajectory_array
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import InvalidInput, ParameterError
 from plant_emulator.hydraulics import params_array
@@ -367,8 +367,8 @@ def run_samples(
         y_meas = quantise(y_sensor, quant[0])
         if not math.isfinite(y_meas):
             return k
-        yd, yd1, yd2, yd3 = reference_kernel(tr, t)
-        u1, u2 = ctrl_kernels.step(cp, cc, co, cs, y_meas, yd, yd1, yd2, yd3)
+        u1, u2 = ctrl_kernels.step_on_trajectory(cp, cc, co, cs, tr, t, y_meas)
+        yd = cs[ctrl_kernels.S_YD]
         u1 = quantise(u1, quant[1])
         u2 = quantise(u2, quant[2])
         rec[k, 0] = t
