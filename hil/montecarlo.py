@@ -8,27 +8,31 @@ every metric per controller, and the figures show the CDF of max |e| and a sensi
 
 Parameters (``--vary NAME=DIST:ARGS``, repeatable, or the ``[vary]`` table of ``--study``)
 ---------------------------------------------------------------------------------------------
-``NAME`` is a float field of :class:`plant_emulator.params.PlantParams` by its frozen dataclass
-field name (``bulk_modulus_pa``, ``mass_kg``, ``damping_nspm``, ``leakage_m5_per_ns``,
-``valve_gain``, ``dead_volume_piston_m3``, ``prv_gain_pa_per_v``, ``prv_time_constant_s``, ...),
-a nested field by its dotted path (``disturbance.d1_amp_mps2``), or a rig-dynamics setting in
-the reserved ``rig.`` namespace (:data:`RIG_SETTINGS`):
+``NAME`` is a numeric field of :class:`plant_emulator.params.PlantParams` by its frozen
+dataclass field name (``bulk_modulus_pa``, ``mass_kg``, ``damping_nspm``,
+``leakage_m5_per_ns``, ``valve_gain``, ``dead_volume_piston_m3``, ``prv_gain_pa_per_v``, ...), a
+nested field by its dotted path (``disturbance.d1_amp_mps2``), or a rig-dynamics setting in the
+``rig.`` namespace:
 
-==========================  ==================================================================
-``rig.prv_time_constant_s``   PRV first-order lag (PlantParams.prv_time_constant_s)
-``rig.position_quantum_m``    sensor quantisation step (0: none; nominal: --wire-quantisation)
-``rig.u1_quantum_v``          PDV command quantisation step
-``rig.u2_quantum_v``          PRV command quantisation step
-``rig.position_noise_m``      white Gaussian sensor noise, standard deviation (seeded per variant;
-                              runs the loop in Python around the compiled steps: ~5x slower)
-``rig.spool_bandwidth_hz``    reserved: spool dynamics, not modelled by this plant yet
-``rig.spool_damping``         reserved: spool dynamics, not modelled by this plant yet
-``rig.command_delay_s``       reserved: command transport delay, not modelled yet
-==========================  ==================================================================
+=================================  ===========================================================
+``rig.spool_bandwidth_hz``         PDV spool bandwidth (PlantParams; 0 = no spool dynamics)
+``rig.spool_damping``              spool damping ratio (acts only with a bandwidth > 0)
+``rig.spool_rate_limit_v_per_s``   spool rate limit; ``rig.spool_deadband_v`` its overlap
+``rig.prv_time_constant_s``        PRV first-order lag; ``rig.prv_rate_limit_pa_per_s``
+``rig.command_delay_s``            transport delay of both commands (RigParams u1/u2_delay_s)
+``rig.command_delay_samples``      the same in whole samples (an integer: draws are rounded)
+``rig.<RigParams field>``          any field of the Scenario's RigParams: ``rig.u1_delay_s``,
+                                   ``rig.u2_delay_samples``, ``rig.sensor_noise_m``,
+                                   ``rig.sensor_quantum_m``, ...
+``rig.wire_position_quantum_m``    the wire's (DBC) resolution of the position, and
+``rig.wire_u1_quantum_v``, ...     of the commands (nominal: --wire-quantisation, else none)
+=================================  ===========================================================
 
-A reserved name becomes usable by itself once the plant (or the Scenario) has the field it
-points at (:class:`RigSetting`: the first existing candidate path wins); until then it is a
-ParameterError that says so.
+The plant's own names work too (``prv_time_constant_s`` is ``rig.prv_time_constant_s``; giving
+both is an error). With sensor noise in the study each variant gets its own noise seed
+(``rig.sensor_seed``, a column of the table; the same noise for every controller of the
+variant). A ``rig.`` setting listed in :data:`RIG_SETTINGS` whose field the model does not
+have is reserved: a ParameterError saying so, until the model has it.
 
 ``DIST:ARGS`` (a value is ``-20%`` / ``+20%`` relative to the nominal, ``0.5x`` a factor of the
 nominal, or a plain number in SI units):
@@ -65,7 +69,8 @@ Study file (``--study FILE.toml``)
     mass_kg = "normal:sigma=10%"
     leakage_m5_per_ns = "loguniform:0.5x,2x"
     disturbance.d1_amp_mps2 = "uniform:0,4"     # dotted keys are nested fields
-    rig.position_quantum_m = "fixed:1e-6"
+    rig.command_delay_s = "uniform:0,0.002"
+    rig.sensor_noise_m = "fixed:1e-6"
 
 Reproducibility
 ---------------
@@ -124,7 +129,7 @@ from hil.scenario_args import (
     prepare_out,
     scenario_from_args,
 )
-from hil.sim import Quantisation, Scenario, SimResult, quantise, simulate
+from hil.sim import Quantisation, Scenario, SimResult, simulate
 from plant_emulator.errors import ParameterError
 from plant_emulator.params import BAR, PlantParams
 
@@ -153,121 +158,140 @@ PERCENTILES = (5, 50, 95)
 
 @dataclass(frozen=True)
 class RigSetting:
-    """A rig-dynamics setting of the ``rig.`` namespace and where it acts.
+    """A named setting of the ``rig.`` namespace and where it acts.
 
-    ``plant_paths``/``scenario_fields``: PlantParams paths or Scenario fields that implement it;
-    the first that exists is used (so a reserved setting plugs in by itself once the model has
-    the field). ``quant_row``: a row of :class:`hil.sim.Quantisation` (its step in SI units).
-    ``noise``: the sensor noise hook."""
+    ``candidates``: groups of dotted paths, ``plant:<PlantParams path>`` or ``scenario:<Scenario
+    path>``; the first group whose paths all exist is used, and all of its paths get the drawn
+    value (``rig.command_delay_s`` sets both commands' delays). A setting none of whose groups
+    exists is reserved: a clear ParameterError until the model has it. ``quant_row``: a row of
+    the wire's resolution table (:class:`hil.sim.Quantisation`), its step in SI units."""
 
     description: str
-    plant_paths: tuple[str, ...] = ()
-    scenario_fields: tuple[str, ...] = ()
+    candidates: tuple[tuple[str, ...], ...] = ()
     quant_row: int | None = None
-    noise: bool = False
 
 
+def _plant(*paths: str) -> tuple[tuple[str, ...], ...]:
+    return tuple((f"plant:{p}",) for p in paths)
+
+
+#: Rig dynamics by name. Besides these, every field of the Scenario's RigParams is variable as
+#: ``rig.<field>`` (``rig.u1_delay_s``, ``rig.u2_delay_samples``, ``rig.sensor_noise_m``, ...).
 RIG_SETTINGS: dict[str, RigSetting] = {
-    "rig.prv_time_constant_s": RigSetting(
-        "PRV first-order lag time constant", plant_paths=("prv_time_constant_s",)
+    "rig.spool_bandwidth_hz": RigSetting("PDV spool bandwidth", _plant("spool_bandwidth_hz")),
+    "rig.spool_damping": RigSetting("PDV spool damping ratio", _plant("spool_damping")),
+    "rig.spool_rate_limit_v_per_s": RigSetting(
+        "PDV spool rate limit", _plant("spool_rate_limit_v_per_s")
     ),
-    "rig.position_quantum_m": RigSetting("sensor quantisation step", quant_row=0),
-    "rig.u1_quantum_v": RigSetting("PDV command quantisation step", quant_row=1),
-    "rig.u2_quantum_v": RigSetting("PRV command quantisation step", quant_row=2),
-    "rig.position_noise_m": RigSetting("sensor noise standard deviation", noise=True),
-    "rig.spool_bandwidth_hz": RigSetting(
-        "spool bandwidth (spool dynamics)",
-        plant_paths=("spool_bandwidth_hz", "spool.bandwidth_hz"),
-    ),
-    "rig.spool_damping": RigSetting(
-        "spool damping ratio (spool dynamics)",
-        plant_paths=(
-            "spool_damping",
-            "spool_damping_ratio",
-            "spool.damping",
-            "spool.damping_ratio",
-        ),
+    "rig.spool_deadband_v": RigSetting("PDV spool overlap", _plant("spool_deadband_v")),
+    "rig.prv_time_constant_s": RigSetting("PRV first-order lag", _plant("prv_time_constant_s")),
+    "rig.prv_rate_limit_pa_per_s": RigSetting(
+        "PRV pressure rate limit", _plant("prv_rate_limit_pa_per_s")
     ),
     "rig.command_delay_s": RigSetting(
-        "command transport delay",
-        plant_paths=("command_delay_s",),
-        scenario_fields=("command_delay_s",),
+        "transport delay of both commands",
+        (("scenario:rig.u1_delay_s", "scenario:rig.u2_delay_s"),),
     ),
+    "rig.command_delay_samples": RigSetting(
+        "transport delay of both commands in samples",
+        (("scenario:rig.u1_delay_samples", "scenario:rig.u2_delay_samples"),),
+    ),
+    "rig.wire_position_quantum_m": RigSetting("the wire's position resolution", quant_row=0),
+    "rig.wire_u1_quantum_v": RigSetting("the wire's PDV command resolution", quant_row=1),
+    "rig.wire_u2_quantum_v": RigSetting("the wire's PRV command resolution", quant_row=2),
 }
+#: Set by the study itself: a variant's sensor noise realisation follows its own seed.
+MANAGED = {"rig.sensor_seed": "the sensor noise seed is drawn per variant from the study seed"}
 
 
 @dataclass(frozen=True)
 class Target:
-    """Where a parameter acts: a PlantParams path, a Scenario field, a quantisation row, noise."""
+    """Where a parameter acts: one or more paths in PlantParams ("plant") or in the Scenario
+    ("scenario", e.g. ("rig", "u1_delay_s")), or a row of the wire's resolution ("quant")."""
 
-    kind: str  # "plant" | "scenario" | "quant" | "noise"
-    path: tuple[str, ...] = ()
+    kind: str  # "plant" | "scenario" | "quant"
+    paths: tuple[tuple[str, ...], ...] = ()
     row: int = -1
+    integer: bool = False  # an int field: the draw is rounded to the nearest integer
 
-    def key(self) -> str:
-        return f"{self.kind}:{'.'.join(self.path)}:{self.row}"
+    def settings(self) -> set[str]:
+        if self.kind == "quant":
+            return {f"quant:{self.row}"}
+        return {f"{self.kind}:{'.'.join(p)}" for p in self.paths}
 
 
-def _plant_path(name: str) -> tuple[str, ...] | None:
-    """The dotted name as a path of float fields through PlantParams' nested dataclasses."""
-    obj: Any = PlantParams()
+def _field_path(root: Any, name: str) -> tuple[tuple[str, ...], bool] | None:
+    """The dotted name as a path of dataclass fields ending on a number: (path, is_int)."""
+    obj: Any = root
     parts = tuple(name.split("."))
-    for i, part in enumerate(parts):
+    for part in parts:
         if not dataclasses.is_dataclass(obj) or part not in {
             f.name for f in dataclasses.fields(obj)
         }:
             return None
         obj = getattr(obj, part)
-        if i < len(parts) - 1 and not dataclasses.is_dataclass(obj):
-            return None
-    if isinstance(obj, bool) or not isinstance(obj, float):
+    if isinstance(obj, bool) or not isinstance(obj, float | int):
         return None
-    return parts
+    return parts, isinstance(obj, int)
 
 
-def _float_fields(prefix: str, obj: Any) -> list[str]:
+def _number_fields(prefix: str, obj: Any) -> list[str]:
     out = []
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         if dataclasses.is_dataclass(v):
-            out += _float_fields(f"{prefix}{f.name}.", v)
-        elif isinstance(v, float):
+            out += _number_fields(f"{prefix}{f.name}.", v)
+        elif isinstance(v, float | int) and not isinstance(v, bool):
             out.append(prefix + f.name)
     return out
 
 
+def _resolve_group(group: Sequence[str]) -> Target | None:
+    paths = []
+    integer = False
+    kind = ""
+    for item in group:
+        kind, _, dotted = item.partition(":")
+        found = _field_path(PlantParams() if kind == "plant" else Scenario(), dotted)
+        if found is None:
+            return None
+        paths.append(found[0])
+        integer = found[1]
+    return Target(kind, tuple(paths), integer=integer)
+
+
 def resolve_target(name: str) -> Target:
     """The target of a parameter name; ParameterError for unknown or not-yet-modelled names."""
+    if name in MANAGED:
+        raise ParameterError(f"{name} cannot be varied: {MANAGED[name]}")
     if name.startswith("rig."):
         rig = RIG_SETTINGS.get(name)
-        if rig is None:
+        if rig is not None:
+            if rig.quant_row is not None:
+                return Target("quant", row=rig.quant_row)
+            for group in rig.candidates:
+                target = _resolve_group(group)
+                if target is not None:
+                    return target
             raise ParameterError(
-                f"unknown rig setting {name!r}; the rig. namespace has: {', '.join(RIG_SETTINGS)}"
+                f"{name} ({rig.description}) is reserved: this version of the plant does not "
+                "model it, so it cannot be varied"
             )
-        for path in rig.plant_paths:
-            parts = _plant_path(path)
-            if parts is not None:
-                return Target("plant", parts)
-        scenario_fields = {f.name for f in dataclasses.fields(Scenario)}
-        for fname in rig.scenario_fields:
-            if fname in scenario_fields:
-                return Target("scenario", (fname,))
-        if rig.quant_row is not None:
-            return Target("quant", row=rig.quant_row)
-        if rig.noise:
-            return Target("noise")
+        field_ = _field_path(Scenario(), name)  # rig.<a RigParams field>
+        if field_ is not None:
+            return Target("scenario", (field_[0],), integer=field_[1])
+        known = [*RIG_SETTINGS, *_number_fields("rig.", Scenario().rig)]
         raise ParameterError(
-            f"{name} ({rig.description}) is reserved: this version of the plant does not model "
-            "it yet, so it cannot be varied"
+            f"unknown rig setting {name!r}; the rig. namespace has: "
+            f"{', '.join(k for k in known if k not in MANAGED)}"
         )
-    parts = _plant_path(name)
-    if parts is None:
-        known = ", ".join(_float_fields("", PlantParams()))
+    found = _field_path(PlantParams(), name)
+    if found is None:
         raise ParameterError(
-            f"unknown parameter {name!r}: not a float field of PlantParams; variable are {known}, "
-            f"and {', '.join(RIG_SETTINGS)}"
+            f"unknown parameter {name!r}: not a numeric field of PlantParams; variable are "
+            f"{', '.join(_number_fields('', PlantParams()))}, and rig.* (see hil montecarlo --help)"
         )
-    return Target("plant", parts)
+    return Target("plant", (found[0],), integer=found[1])
 
 
 @dataclass(frozen=True)
@@ -313,17 +337,21 @@ def _number(text: str, what: str) -> float:
     return v
 
 
+def _relative_base(nominal: float, token: str, what: str) -> float:
+    if nominal == 0.0 or not math.isfinite(nominal):
+        raise ParameterError(
+            f"{what}: {token!r} is relative but the nominal is {nominal!r}; give absolute values"
+        )
+    return nominal
+
+
 def _value(token: str, nominal: float, what: str) -> float:
     """``-20%`` relative to nominal, ``0.5x`` times nominal, or an absolute number."""
     tok = token.strip().replace(" ", "")
-    if tok.endswith("%") or tok.endswith("x"):
-        if nominal == 0.0:
-            raise ParameterError(
-                f"{what}: {token!r} is relative but the nominal is 0; give absolute values"
-            )
-        if tok.endswith("%"):
-            return nominal * (1.0 + _number(tok[:-1], what) / 100.0)
-        return nominal * _number(tok[:-1], what)
+    if tok.endswith("%"):
+        return _relative_base(nominal, token, what) * (1.0 + _number(tok[:-1], what) / 100.0)
+    if tok.endswith("x"):
+        return _relative_base(nominal, token, what) * _number(tok[:-1], what)
     return _number(tok, what)
 
 
@@ -331,10 +359,8 @@ def _spread(token: str, nominal: float, what: str) -> float:
     """A standard deviation: ``10%`` or ``0.1x`` of |nominal|, or absolute."""
     tok = token.strip()
     if tok.endswith("%") or tok.endswith("x"):
-        if nominal == 0.0:
-            raise ParameterError(f"{what}: {token!r} is relative but the nominal is 0")
         scale = 100.0 if tok.endswith("%") else 1.0
-        v = abs(nominal) * _number(tok[:-1], what) / scale
+        v = abs(_relative_base(nominal, token, what)) * _number(tok[:-1], what) / scale
     else:
         v = _number(tok, what)
     if not v > 0.0:
@@ -348,9 +374,8 @@ def _keywords(args: str, allowed: Sequence[str], what: str) -> dict[str, str]:
         key, sep, val = item.partition("=")
         key = key.strip()
         if not sep or key not in allowed:
-            raise ParameterError(
-                f"{what}: expected {' and '.join(k + '=...' for k in allowed)}, got {item!r}"
-            )
+            expected = " and ".join(k + "=..." for k in allowed)
+            raise ParameterError(f"{what}: expected {expected}, got {item!r}")
         out[key] = val.strip()
     return out
 
@@ -382,6 +407,8 @@ def parse_distribution(spec: str, nominal: float, name: str) -> Distribution:
         if "sigma" not in kw:
             raise ParameterError(f"{what}: normal needs sigma=..., e.g. normal:sigma=10%")
         mean = _value(kw["mean"], nominal, what) if "mean" in kw else nominal
+        if not math.isfinite(mean):
+            raise ParameterError(f"{what}: the mean {mean!r} is not finite; give mean=...")
         return Distribution(kind, mean, _spread(kw["sigma"], nominal, what))
     if kind == "lognormal":
         kw = _keywords(args, ("sigma", "median"), what)
@@ -390,8 +417,8 @@ def parse_distribution(spec: str, nominal: float, name: str) -> Distribution:
         s = kw["sigma"].strip()
         sigma = _number(s[:-1], what) / 100.0 if s.endswith("%") else _number(s, what)
         median = _value(kw["median"], nominal, what) if "median" in kw else nominal
-        if not sigma > 0.0 or not median > 0.0:
-            raise ParameterError(f"{what}: lognormal needs sigma > 0 and a median > 0")
+        if not sigma > 0.0 or not (median > 0.0 and math.isfinite(median)):
+            raise ParameterError(f"{what}: lognormal needs sigma > 0 and a finite median > 0")
         return Distribution(kind, median, sigma)
     parts = [s for s in args.split(",") if s.strip()]
     if len(parts) != 1:
@@ -411,10 +438,13 @@ class Parameter:
     stream: int  # crc32 of the name: the second word of the per-variant seed
 
     def draw(self, seed: int, variant: int) -> float:
+        """The value variant ``variant`` applies (an int field's draw rounded)."""
         if self.dist.kind == "fixed":
-            return self.dist.a
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(variant, self.stream)))
-        return self.dist.draw(rng)
+            v = self.dist.a
+        else:
+            ss = np.random.SeedSequence(seed, spawn_key=(variant, self.stream))
+            v = self.dist.draw(np.random.default_rng(ss))
+        return float(round(v)) if self.target.integer else v
 
 
 def parse_vary(text: str) -> tuple[str, str]:
@@ -428,6 +458,8 @@ def parse_vary(text: str) -> tuple[str, str]:
 
 
 # --------------------------------------------------------------------------- the study
+
+SENSOR_SEED = "rig.sensor_seed"
 
 
 @dataclass(frozen=True)
@@ -448,9 +480,26 @@ class Study:
     def names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.parameters)
 
+    @property
+    def noisy(self) -> bool:
+        """Sensor noise somewhere: each variant then gets its own noise seed (a column)."""
+        varied = any(
+            ("scenario:rig.sensor_noise_m" in p.target.settings()) for p in self.parameters
+        )
+        return varied or self.scenario.rig.sensor_noise_m > 0.0
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The parameter columns of a row: the drawn values, and the noise seed if any."""
+        return (*self.names, SENSOR_SEED) if self.noisy else self.names
+
     def draw(self, variant: int) -> tuple[float, ...]:
-        """Variant ``variant``'s values, in the order of :attr:`parameters`."""
-        return tuple(p.draw(self.seed, variant) for p in self.parameters)
+        """Variant ``variant``'s values, in the order of :attr:`columns`."""
+        values = tuple(p.draw(self.seed, variant) for p in self.parameters)
+        if self.noisy:
+            ss = np.random.SeedSequence(self.seed, spawn_key=(variant, zlib.crc32(b"sensor_seed")))
+            values += (float(ss.generate_state(1, dtype=np.uint32)[0]),)
+        return values
 
     def definition(self) -> dict[str, Any]:
         """A JSON-able description; two studies with equal definitions give equal rows."""
@@ -470,48 +519,44 @@ class Study:
                     "scenario": repr(self.scenario),
                     "controller_config": repr(self.config),
                     "wire_profile": self.wire_profile,
-                    "quantisation": [list(r) for r in self.quantisation]
-                    if self.quantisation
-                    else None,
+                    "quantisation": (
+                        [list(r) for r in self.quantisation] if self.quantisation else None
+                    ),
                 }
             )
         )
 
-    def inputs(self, values: Sequence[float], variant: int) -> tuple[Scenario, dict[str, Any]]:
-        """The Scenario and the extra ``simulate`` arguments of one variant.
+    def inputs(self, values: Sequence[float], variant: int = 0) -> tuple[Scenario, dict[str, Any]]:
+        """The Scenario and the extra ``simulate`` arguments of one variant (``values`` in the
+        order of :attr:`columns`, as :meth:`draw` gives them).
 
         ``simulate(name, scenario, study.config, **kwargs)`` is exactly what a worker runs, so
-        this is also how to rerun a row of the table by hand. A fresh noise generator comes with
-        every call: each controller of a variant sees the same noise."""
+        this is also how to rerun a row of the table by hand."""
         plant_updates: dict[str, Any] = {}
         scenario_updates: dict[str, Any] = {}
         table = np.array(self.quantisation, dtype=np.float64) if self.quantisation else None
-        noise = 0.0
-        for p, v in zip(self.parameters, values, strict=True):
+        for p, v in zip(self.parameters, values, strict=False):
             t = p.target
-            if t.kind == "plant":
-                node = plant_updates
-                for part in t.path[:-1]:
-                    node = node.setdefault(part, {})
-                node[t.path[-1]] = float(v)
-            elif t.kind == "scenario":
-                scenario_updates[t.path[0]] = float(v)
-            elif t.kind == "quant":
+            value: float | int = int(v) if t.integer else float(v)
+            if t.kind == "quant":
                 if table is None:
                     table = Quantisation.none().table.copy()
                 _set_quantum(table, t.row, float(v))
-            else:
-                noise = float(v)
+                continue
+            for path in t.paths:
+                node = plant_updates if t.kind == "plant" else scenario_updates
+                for part in path[:-1]:
+                    node = node.setdefault(part, {})
+                node[path[-1]] = value
+        if self.noisy:
+            scenario_updates.setdefault("rig", {})["sensor_seed"] = int(values[-1])
         plant = _replace_nested(self.scenario.plant, plant_updates)
-        scenario = dataclasses.replace(self.scenario, plant=plant, **scenario_updates)
+        scenario = _replace_nested(
+            dataclasses.replace(self.scenario, plant=plant), scenario_updates
+        )
         kwargs: dict[str, Any] = {}
         if table is not None and np.any(table[:, 0] != 0.0):
             kwargs["quantisation"] = Quantisation(table)
-        if noise != 0.0:
-            if noise < 0.0:
-                raise ParameterError(f"rig.position_noise_m must be >= 0, got {noise!r}")
-            row = table[0].copy() if table is not None else np.zeros(6)
-            kwargs["measure"] = NoisySensor(noise, self.seed, variant, row)
         return scenario, kwargs
 
 
@@ -544,20 +589,6 @@ def _nominal_quantum(table: tuple[tuple[float, ...], ...] | None, row: int) -> f
     return float(table[row][1] * table[row][5])
 
 
-class NoisySensor:
-    """``measure`` hook for :func:`hil.sim.simulate`: white Gaussian noise, then the wire's
-    position resolution; seeded by (seed, variant), so every controller sees the same noise."""
-
-    def __init__(self, sigma_m: float, seed: int, variant: int, quant_row: NDArray[np.float64]):
-        stream = zlib.crc32(b"rig.position_noise_m/sequence")
-        self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(variant, stream)))
-        self._sigma = sigma_m
-        self._row = np.ascontiguousarray(quant_row, dtype=np.float64)
-
-    def __call__(self, position_m: float) -> float:
-        return float(quantise(position_m + self._sigma * self._rng.standard_normal(), self._row))
-
-
 def build_study(
     scenario: Scenario,
     config: ControllerConfig,
@@ -572,44 +603,41 @@ def build_study(
         raise ParameterError(f"--seed must be an integer >= 0, got {seed!r}")
     if not vary:
         raise ParameterError("the study varies no parameter (give --vary or a [vary] table)")
-    qtable = (
-        tuple(tuple(float(v) for v in row) for row in quantisation.table) if quantisation else None
-    )
+    qtable = None
+    if quantisation is not None:
+        qtable = tuple(tuple(float(v) for v in row) for row in quantisation.table)
     params: list[Parameter] = []
     seen: dict[str, str] = {}
     for name, spec in vary.items():
         target = resolve_target(name)
-        if target.key() in seen:
-            raise ParameterError(
-                f"{name} and {seen[target.key()]} are the same setting: vary it once"
-            )
-        seen[target.key()] = name
-        if target.kind == "plant":
-            obj: Any = scenario.plant
-            for part in target.path:
-                obj = getattr(obj, part)
-            nominal = float(obj)
-        elif target.kind == "scenario":
-            nominal = float(getattr(scenario, target.path[0]))
-        elif target.kind == "quant":
+        for key in target.settings():
+            if key in seen:
+                raise ParameterError(
+                    f"{name} and {seen[key]} set the same setting ({key}): vary it once"
+                )
+            seen[key] = name
+        if target.kind == "quant":
             nominal = _nominal_quantum(qtable, target.row)
         else:
-            nominal = 0.0
+            obj: Any = scenario.plant if target.kind == "plant" else scenario
+            for part in target.paths[0]:
+                obj = getattr(obj, part)
+            nominal = float(obj)
         dist = parse_distribution(spec, nominal, name)
-        spec_text = spec.strip()
-        params.append(Parameter(name, spec_text, target, nominal, dist, zlib.crc32(name.encode())))
+        params.append(
+            Parameter(name, spec.strip(), target, nominal, dist, zlib.crc32(name.encode()))
+        )
     study = Study(scenario, config, tuple(params), seed, qtable, wire_profile)
     # the support's ends of bounded laws, each on its own: a bad range fails before any draw
-    nominal_values = [p.nominal for p in params]
     for i, p in enumerate(params):
         b = p.dist.bounds()
         if b is None:
             continue
         for end in b:
-            values = list(nominal_values)
-            values[i] = end
+            values = [q.nominal for q in params]
+            values[i] = float(round(end)) if p.target.integer else end
             try:
-                study.inputs(values, 0)
+                study.inputs(values)
             except ParameterError as exc:
                 raise ParameterError(
                     f"--vary {p.name}={p.spec}: the value {end!r} is refused: {exc}"
@@ -626,10 +654,10 @@ def check_variants(study: Study, variants: Sequence[int]) -> list[tuple[float, .
         try:
             study.inputs(values, i)
         except ParameterError as exc:
-            drawn = ", ".join(f"{n}={v:.6g}" for n, v in zip(study.names, values, strict=True))
+            drawn = ", ".join(f"{n}={v:.6g}" for n, v in zip(study.columns, values, strict=True))
             raise ParameterError(
-                f"variant {i} ({drawn}) is not a valid plant: {exc}. Narrow the distribution or use "
-                "one that stays positive (loguniform, lognormal)"
+                f"variant {i} ({drawn}) is not a valid plant: {exc}. Narrow the distribution or "
+                "use one that stays positive (loguniform, lognormal)"
             ) from None
         out.append(values)
     return out
@@ -720,8 +748,8 @@ def run_one(study: Study, variant: int, values: Sequence[float], controller: str
         msg = str(exc).splitlines()[0] if str(exc) else ""
         row = failed_row(f"{type(exc).__name__}: {msg}"[:300])
     row = {"variant": variant, "controller": controller.upper(), **row}
-    for name, v in zip(study.names, values, strict=True):
-        row[name] = float(v)
+    for name, v in zip(study.columns, values, strict=True):
+        row[name] = int(v) if name == SENSOR_SEED else float(v)
     return row
 
 
@@ -756,15 +784,11 @@ _WARMED: set[tuple[Any, ...]] = set()
 
 def warm_worker(study: Study, controllers: Sequence[str]) -> float:
     """Compile or load, once per process, the kernels these runs call (a 5-sample run each)."""
-    key = (
-        study.scenario.plant_model,
-        tuple(controllers),
-        any(p.target.kind == "noise" for p in study.parameters),
-    )
+    key = (study.scenario.plant_model, tuple(controllers))
     if key in _WARMED:
         return 0.0
     t0 = time.perf_counter()
-    scenario, kwargs = study.inputs([p.nominal for p in study.parameters], 0)
+    scenario, kwargs = study.inputs(study.draw(0), 0)
     short = dataclasses.replace(scenario, duration_s=5.0 / scenario.rate_hz)
     for name in controllers:
         simulate(name, short, study.config, **kwargs)
@@ -984,6 +1008,8 @@ def _schema(study: Study) -> Any:
 
     cols = [pa.field("variant", pa.int64()), pa.field("controller", pa.string())]
     cols += [pa.field(n, pa.float64()) for n in study.names]
+    if study.noisy:
+        cols.append(pa.field(SENSOR_SEED, pa.int64()))
     cols += [pa.field("failed", pa.bool_()), pa.field("reason", pa.string())]
     cols += [pa.field(m, pa.float64()) for m in METRICS]
     cols += [pa.field("end_stop_contact", pa.bool_()), pa.field("cavitation", pa.bool_())]
@@ -1095,8 +1121,6 @@ def batch_size_for(study: Study, n_controllers: int, n_variants: int, workers: i
     """Variants per task: about TARGET_TASK_S of work, and at least 4 tasks per worker."""
     sc = study.scenario
     per_run = RUN_S_PER_SIM_S_AT_1KHZ * sc.duration_s * sc.rate_hz / 1000.0
-    if any(p.target.kind == "noise" for p in study.parameters):
-        per_run *= 5.0  # the Python loop around the compiled steps
     by_time = math.ceil(TARGET_TASK_S / max(per_run * max(n_controllers, 1), 1e-6))
     by_balance = math.ceil(n_variants / max(4 * workers, 1))
     return max(1, min(by_time, by_balance))
@@ -1598,8 +1622,10 @@ def add_montecarlo_parser(sub: Any) -> argparse.ArgumentParser:
         epilog="--vary NAME=DIST:ARGS, DIST one of uniform:LO,HI loguniform:LO,HI "
         "normal:sigma=S[,mean=M] lognormal:sigma=S[,median=M] fixed:V, values as -20%%, 0.5x or "
         "absolute SI numbers; NAME a PlantParams field (bulk_modulus_pa, "
-        "disturbance.d1_amp_mps2, ...) or rig.* (rig.position_quantum_m, rig.position_noise_m, "
-        "rig.prv_time_constant_s, ...). See README 'Monte Carlo' and hil/montecarlo.py.",
+        "disturbance.d1_amp_mps2, ...) or rig.* (rig.spool_bandwidth_hz, rig.spool_damping, "
+        "rig.prv_time_constant_s, rig.command_delay_s, rig.u1_delay_samples, "
+        "rig.sensor_noise_m, rig.sensor_quantum_m, rig.wire_position_quantum_m, ...). See "
+        "README 'Monte Carlo' and hil/montecarlo.py.",
     )
     add_scenario_options(p)
     p.add_argument(

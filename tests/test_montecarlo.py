@@ -20,7 +20,7 @@ from hil.cli import build_parser, main
 from hil.report import controller_metrics, saving_pct
 from hil.sim import Quantisation, Scenario, simulate
 from plant_emulator.errors import ParameterError
-from plant_emulator.params import PlantParams
+from plant_emulator.params import PlantParams, RigParams
 
 SHORT = Scenario(duration_s=1.0)  # metric window [0.2, 1] s: the same code path, 10x cheaper
 
@@ -64,34 +64,48 @@ def test_executors_give_identical_tables(tmp_path: Path) -> None:
 
 
 def test_a_row_is_what_hil_sim_gives(tmp_path: Path) -> None:
-    """Rerun one variant through hil sim's simulate, plant built by hand: the same row."""
+    """Rerun one variant through hil sim's simulate, plant and rig built by hand: the same row
+    (plant parameters, spool dynamics, command delay, sensor noise with the variant's seed, the
+    wire's position resolution)."""
     vary = {
         "bulk_modulus_pa": "uniform:-20%,+20%",
         "mass_kg": "normal:sigma=10%",
         "disturbance.d1_amp_mps2": "uniform:0,4",
-        "rig.position_quantum_m": "uniform:0.5e-6,2e-6",
+        "rig.spool_bandwidth_hz": "uniform:200,400",
+        "rig.command_delay_s": "uniform:0,0.001",
+        "rig.sensor_noise_m": "fixed:2e-7",
+        "rig.wire_position_quantum_m": "uniform:0.5e-6,2e-6",
     }
     study = _study(vary)
     _run(study, tmp_path, 3)
     rows = _table(tmp_path).to_pylist()
     row = {r["controller"]: r for r in rows if r["variant"] == 2}
     r = row["OFDESC"]
+    assert r["rig.sensor_seed"] == row["OFDC"]["rig.sensor_seed"] > 0
     plant = dataclasses.replace(
         PlantParams(),
         bulk_modulus_pa=r["bulk_modulus_pa"],
         mass_kg=r["mass_kg"],
+        spool_bandwidth_hz=r["rig.spool_bandwidth_hz"],
         disturbance=dataclasses.replace(
             PlantParams().disturbance, d1_amp_mps2=r["disturbance.d1_amp_mps2"]
         ),
     )
+    rig = RigParams(
+        u1_delay_s=r["rig.command_delay_s"],
+        u2_delay_s=r["rig.command_delay_s"],
+        sensor_noise_m=2e-7,
+        sensor_seed=r["rig.sensor_seed"],
+    )
     table = np.zeros((3, 6))
-    table[0] = (1.0, r["rig.position_quantum_m"], 0.0, -np.inf, np.inf, 1.0)
-    scenario = Scenario(duration_s=1.0, plant=plant)
+    table[0] = (1.0, r["rig.wire_position_quantum_m"], 0.0, -np.inf, np.inf, 1.0)
+    scenario = Scenario(duration_s=1.0, plant=plant, rig=rig)
     supply = {}
     for name in ("ofdc", "ofdesc"):
         result = simulate(name, scenario, ControllerConfig(), quantisation=Quantisation(table))
         m = controller_metrics(result)
         got = row[name.upper()]
+        assert not got["failed"] and got["reason"] == ""
         for key in (
             "max_abs_error_mm",
             "rms_error_mm",
@@ -104,7 +118,6 @@ def test_a_row_is_what_hil_sim_gives(tmp_path: Path) -> None:
             assert got[key] == m[key], key
         for key in ("supply", "drawn", "throttle_in", "throttle_out", "overflow", "end_stop"):
             assert got[f"energy_kj.{key}"] == m["energy_kj"][key], key
-        assert not got["failed"] and got["reason"] == ""
         supply[name] = m["energy_kj"]["supply"]
     assert r[mc.SAVING] == saving_pct(supply["ofdc"], supply["ofdesc"])
     assert row["OFDC"][mc.SAVING] == 0.0
@@ -203,7 +216,9 @@ def test_a_failing_run_is_a_failed_row(tmp_path: Path, monkeypatch: pytest.Monke
         ("mass_kg=normal:sigma=200%", "variant .* not a valid plant.*mass_kg"),
         ("prv_time_constant_s=uniform:-20%,+20%", "nominal is 0"),
         ("rig.nonexistent=uniform:0,1", "unknown rig setting"),
-        ("rig.position_quantum_m=uniform:-1e-6,1e-6", "quantisation step must be >= 0"),
+        ("rig.wire_position_quantum_m=uniform:-1e-6,1e-6", "quantisation step must be >= 0"),
+        ("rig.sensor_noise_m=uniform:-1e-6,1e-6", "sensor_noise_m must be >= 0"),
+        ("rig.spool_bandwidth_hz=uniform:100,5000", "2 kHz"),
         ("mass_kg", "NAME=DIST:ARGS"),
     ],
 )
@@ -214,21 +229,35 @@ def test_bad_vary_specs_are_parameter_errors(spec: str, match: str) -> None:
         mc.check_variants(study, range(50))
 
 
-def test_two_names_for_one_setting_and_reserved_rig_names() -> None:
+def test_rig_names(monkeypatch: pytest.MonkeyPatch) -> None:
+    """rig.* reaches the plant's valve dynamics and the Scenario's RigParams; two names for one
+    setting, the managed seed and not-yet-modelled settings are refused."""
+    assert mc.resolve_target("rig.spool_bandwidth_hz").paths == (("spool_bandwidth_hz",),)
+    delay = mc.resolve_target("rig.command_delay_s")
+    assert (delay.kind, delay.paths) == ("scenario", (("rig", "u1_delay_s"), ("rig", "u2_delay_s")))
+    assert mc.resolve_target("rig.u2_delay_samples").integer
     with pytest.raises(ParameterError, match="same setting"):
         _study(
             {"prv_time_constant_s": "uniform:0,0.01", "rig.prv_time_constant_s": "uniform:0,0.01"}
         )
-    for name in ("rig.spool_bandwidth_hz", "rig.spool_damping", "rig.command_delay_s"):
-        setting = mc.RIG_SETTINGS[name]
-        modelled = any(mc._plant_path(p) for p in setting.plant_paths) or any(
-            f.name in setting.scenario_fields for f in dataclasses.fields(Scenario)
-        )
-        if modelled:  # the other issue has added it: it must resolve to its field
-            assert mc.resolve_target(name).kind in ("plant", "scenario")
-        else:
-            with pytest.raises(ParameterError, match="reserved"):
-                mc.resolve_target(name)
+    with pytest.raises(ParameterError, match="same setting"):
+        _study({"rig.command_delay_s": "uniform:0,0.01", "rig.u2_delay_s": "uniform:0,0.01"})
+    with pytest.raises(ParameterError, match="cannot be varied"):
+        _study({"rig.sensor_seed": "fixed:1"})
+    monkeypatch.setitem(
+        mc.RIG_SETTINGS, "rig.valve_hysteresis_v", mc.RigSetting("x", (("plant:hysteresis_v",),))
+    )
+    with pytest.raises(ParameterError, match="reserved"):
+        _study({"rig.valve_hysteresis_v": "uniform:0,0.1"})
+
+
+def test_integer_settings_take_rounded_draws() -> None:
+    study = _study({"rig.command_delay_samples": "uniform:-0.5,2.5"})
+    values = {study.draw(i)[0] for i in range(60)}
+    assert values == {0.0, 1.0, 2.0}
+    scenario, _ = study.inputs(study.draw(5), 5)
+    assert isinstance(scenario.rig.u1_delay_samples, int)
+    assert scenario.rig.u1_delay_samples == scenario.rig.u2_delay_samples == int(study.draw(5)[0])
 
 
 def test_cli_errors_are_messages_not_tracebacks(
