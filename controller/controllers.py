@@ -265,8 +265,11 @@ def settings_array(
         and config.rig.u2_delay_samples == 0
         and not (config.model.spool_bandwidth_hz > 0.0 or config.model.prv_time_constant_s > 0.0)
     )
-    # nothing to compensate on the paper's ideal rig: the variant is the paper's design exactly
-    fill_compensation(c, config.model, config.rig, period_s, config.compensation and not ideal)
+    # nothing to compensate on the paper's ideal rig: the variant is the paper's design exactly;
+    # only the backstepping family has one (PID has no model; the SMC's, measured, was worse
+    # with a delay and unstable with a spool model: docs/rig-compensation.md)
+    compensated = config.compensation and not ideal and ctrl.kind >= kernels.OFC
+    fill_compensation(c, config.model, config.rig, period_s, compensated)
     return c
 
 

@@ -37,6 +37,7 @@ from hil.scenario_args import (
     log,
     parse_controllers,
     prepare_out,
+    rig_settings,
     run_many,
     scenario_from_args,
 )
@@ -75,6 +76,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         {
             "observer_discretisation": config.observer.discretisation,
             "wire_quantisation": args.wire_quantisation or False,
+            **rig_settings(args),
         },
     )
     write_summary(out / "summary.json", summary)
@@ -266,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the scenario for each controller, stop both, and report like hil sim plus bus and "
         "timing figures. Writes summary.json, the bus log (candump .log), time series and plots.",
     )
-    add_scenario_options(p)
+    add_scenario_options(p, default_rig="realistic")
     run_mod.add_run_options(p)
     p.set_defaults(func=run_mod.cmd_run)
 
@@ -280,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
         "load, with the wire-time model off and on. Writes timing.json, timing.png and "
         "timing_timeline.png.",
     )
-    add_scenario_options(p, many_controllers=False)
+    add_scenario_options(p, many_controllers=False, default_rig="realistic")
     run_mod.add_run_options(p)
     jitter_mod.add_jitter_options(p)
     p.set_defaults(func=jitter_mod.cmd_jitter, duration_s=60.0, out="out/jitter")
@@ -310,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Emulate the rig: publish the position frame every sample period, apply the "
         "latest valid command (zero-order hold), publish telemetry, keep the energy integrals.",
     )
-    add_scenario_options(p, many_controllers=False)
+    add_scenario_options(p, many_controllers=False, default_rig="realistic")
     run_mod.add_plant_options(p)
     p.set_defaults(func=run_mod.cmd_plant)
 

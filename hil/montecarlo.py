@@ -931,6 +931,8 @@ class DaskExecutor(Executor):
             )
             self._client = Client(self._cluster)
             self._client.wait_for_workers(workers, timeout=120)
+            # our own worker processes share the terminal: Ctrl-C is the parent's to handle
+            self._client.run(_pool_worker_init)
         info = self._client.scheduler_info(n_workers=-1)["workers"]
         self._addresses = sorted(info)
         self.workers = sum(int(w.get("nthreads", 1)) for w in info.values())

@@ -117,6 +117,12 @@ class PlantEmulator:
         self._pp = params_array(self.params)
         self._interval = plant_kernels.advance_interval
         self._interval2 = plant_kernels.advance_interval2
+        # the rig: per-command transport delays (sub-steps) and the sensor (scenario.rig)
+        self.rig = scenario.rig
+        self._q1, self._q2 = scenario.rig.delay_substeps(
+            self.period_s, scenario.integrator.substeps(self.period_s)
+        )
+        self._events: list[tuple[int, int, float]] = []  # (sub-step, channel, value) delayed
         self._seg_bounds = np.zeros(8, dtype=np.int64)  # command segments of one interval
         self._seg_u1 = np.zeros(8)
         self._seg_u2 = np.zeros(8)
@@ -166,7 +172,14 @@ class PlantEmulator:
     def sensor_frames(self) -> list[Frame]:
         """The position frame(s) of sample k: the true position, through the DBC's resolution
         (and through the sensor's injected faults, if any)."""
+        r = self.rig
         y = float(self.x[0])
+        if r.sensor_noise_m or r.sensor_quantum_m:
+            y = float(
+                plant_kernels.sensor_reading(
+                    y, self.k, r.sensor_noise_m, r.sensor_quantum_m, r.sensor_seed
+                )
+            )
         if self.faults is not None:
             reported = self.faults.sensor(self.k * self.period_s, y)
             if reported is None:
@@ -366,6 +379,7 @@ class PlantEmulator:
             self.valve_state = ValveState.FAULT
             self._rearm = 0
             self._pending = []
+            self._events = []  # the valve's own fault reaction is immediate, never delayed
             self._u = self.safe_output
 
     def has_answer(self) -> bool:
@@ -409,6 +423,8 @@ class PlantEmulator:
         if not self.answered[k]:
             self.counters.add("missed_samples")
         u = self._u
+        if self._q1 or self._q2:
+            self._delay_pending()
         pending = self._pending
         if self.faults is None and (
             not pending or (len(pending) == 1 and pending[0][0] < self.n_sub)
@@ -501,6 +517,28 @@ class PlantEmulator:
             self.compute_ns[k] = self.handling_ns[k]
         self.k += 1
         self._watchdog()
+
+    def _delay_pending(self) -> None:
+        """The rig's transport delays: each output that would be in force from a sub-step of
+        this interval (or the next) is so only q1 (u1) or q2 (u2) sub-steps later; the pending
+        list becomes the changes due in this interval, channel by channel."""
+        k0 = self.k * self.n_sub
+        for boundary, u in self._pending:
+            self._events.append((k0 + boundary + self._q1, 0, u[0]))
+            self._events.append((k0 + boundary + self._q2, 1, u[1]))
+        end = k0 + self.n_sub
+        due = sorted(e for e in self._events if e[0] < end)
+        self._events = [e for e in self._events if e[0] >= end]
+        current = list(self._u)
+        pending: list[tuple[int, tuple[float, float]]] = []
+        for at, channel, value in due:
+            current[channel] = value
+            boundary = max(at - k0, 0)
+            if pending and pending[-1][0] == boundary:
+                pending[-1] = (boundary, (current[0], current[1]))
+            else:
+                pending.append((boundary, (current[0], current[1])))
+        self._pending = pending
 
     def skip_sample(self) -> None:
         """The loop fell a whole period behind: sample k is never sent, its interval still is

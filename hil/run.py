@@ -51,7 +51,15 @@ from hil.rt import (
     options_from_args,
     release_realtime,
 )
-from hil.scenario_args import log, scenario_from_args
+from hil.scenario_args import (
+    add_rig_options,
+    log,
+    rig_args,
+    rig_from_args,
+    rig_settings,
+    scenario_from_args,
+    with_valves,
+)
 from hil.sim import CONTROLLER_SERIES, PLANT_SERIES, Scenario, SimResult, merge_series
 from hil.warmup import warm_up
 from plant_emulator.jit import cache_dir as jit_cache_dir
@@ -432,6 +440,7 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     )
     add_fault_options(p)
     add_wire_time_option(p)
+    add_rig_options(p, "ideal")  # what the controller knows of its rig's timing and valves
     add_wait_options(add_rt_options(p))
     add_bus_options(p)
 
@@ -441,8 +450,12 @@ def cmd_controller(args: argparse.Namespace) -> int:
 
     codec = Codec(load_profile(args.profile))
     base = ControllerConfig()
+    rig, valves, compensation = rig_from_args(args)
     config = dataclasses.replace(
         base,
+        model=with_valves(base.model, valves),
+        rig=rig,
+        compensation=compensation,
         observer=dataclasses.replace(base.observer, discretisation=args.discretisation),
         supply=dataclasses.replace(base.supply, use_load_estimate=not args.no_load_estimate),
     )
@@ -690,6 +703,7 @@ def run_one(
         args.gc,
         "--timer-slack-us",
         f"{getattr(args, 'timer_slack_us', 1.0):g}",
+        *rig_args(args),
         "--wait",
         getattr(args, "wait", "block"),
         "--spin-us",
@@ -731,8 +745,6 @@ def run_one(
         args.plant,
         "--pump-flow-lpm",
         str(args.pump_flow_lpm),
-        "--prv-tau-s",
-        str(args.prv_tau_s),
         "--max-step-s",
         str(args.max_step_s),
         "--initial-supply-bar",
@@ -881,6 +893,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             "interface": bus_cfg.interface,
             "channel": bus_cfg.channel,
             "wire_quantisation": True,
+            **rig_settings(args),
         },
     )
     for name, extra in extras["controllers"].items():

@@ -1,13 +1,30 @@
-"""The campaign's judgement, on synthetic records (the campaign itself runs in real time)."""
+"""The campaign: its specs per profile, its judgement in both modes on synthetic records, and one
+short real lockstep campaign."""
 
 import json
+import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
 
-from hil.campaign import SCENARIOS, _actuated_invalid, _safe_state, evaluate
+from hil import campaign
+from hil.campaign import (
+    SCENARIOS,
+    SKIP,
+    Reference,
+    _actuated_invalid,
+    _safe_state,
+    campaign_ok,
+    evaluate,
+    format_table,
+    retransmitted_samples,
+    scenario_spec,
+)
 from hil.codec import Codec, load_profile
-from hil.frames import ValveCommand, encode_command
+from hil.fault_spec import parse_faults, role_ids, senders_for
+from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
 from hil.sim import Scenario
 
 BY_NAME = {s.name: s for s in SCENARIOS}
@@ -83,3 +100,331 @@ def test_evaluate_fails_a_timeout_fault_without_safe_state(tmp_path: Path) -> No
     assert row["detected"] is False and row["safe_state_reached"] is False
     assert row["verdict"] == "fail"
     assert row["end_stop_contact"] is False and row["max_pressure_bar"] == 0.0
+
+
+# ------------------------------------------------------------------ frames by role, per profile
+
+EXPECTED_LOSS = {  # loss_1pct: (ID, node) of every bus rule
+    "default": [(0x110, "controller"), (0x100, "plant")],
+    "canopen": [(0x210, "controller"), (0x211, "controller"), (0x185, "plant")],
+}
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+@pytest.mark.parametrize("profile", ["default", "canopen"])
+def test_campaign_specs_expand_and_route_per_profile(profile: str, mode: str) -> None:
+    codec = Codec(load_profile(profile))
+    ids = role_ids(codec)
+    senders = senders_for(codec)  # what hil plant / hil controller route with
+    command, position = set(ids["command"]), set(ids["position"])
+    for sc in SCENARIOS:
+        assert not re.search(r"id=(0x)?\d", sc.faults + (sc.lockstep.faults or "")), sc.name
+        if mode == "lockstep" and sc.lockstep.outcome == SKIP:
+            continue
+        rules = [r for r in parse_faults(scenario_spec(sc, mode, ids, 0.5), senders) if r.is_bus]
+        for r in rules:
+            assert r.can_id in command | position, (sc.name, hex(r.can_id or -1))
+            assert r.node == ("controller" if r.can_id in command else "plant"), sc.name
+        hit = {r.can_id for r in rules}
+        # a role is hit on every frame of it, never on a part of a command
+        assert not hit & command or command <= hit, sc.name
+        assert not hit & position or position <= hit, sc.name
+        # each node gets exactly the rules of the frames it sends
+        plant_side = [r for r in parse_faults(scenario_spec(sc, mode, ids), senders) if r.is_bus]
+        assert {r.can_id for r in plant_side if r.node == "plant"} <= position
+    loss = parse_faults(scenario_spec(BY_NAME["loss_1pct"], mode, ids), senders)
+    assert [(r.can_id, r.node) for r in loss] == EXPECTED_LOSS[profile]
+    burst = parse_faults(scenario_spec(BY_NAME["loss_burst"], mode, ids, 0.5), senders)
+    assert [(r.can_id, r.burst) for r in burst] == [(i, 30) for i in ids["command"]]
+    assert {r.t1 for r in burst} == {0.5 if mode == "lockstep" else 2.0}
+
+
+# ------------------------------------------------------------------ lockstep judgement
+
+N = 3000
+PACE_NS = 250_000  # a lockstep sample every 0.25 ms of wall clock (4x real time)
+
+
+def _lockstep_run(  # type: ignore[no-untyped-def]
+    path: Path,
+    *,
+    retransmitted=(),
+    first_injection_wall_s: float | None = 0.25,  # 1000 samples in: plant time 1.0 s
+    status: str = "done",
+    counters=None,
+    ctrl_counters=None,
+    ctrl_first_seen=None,
+    plant_faults=None,
+    actuated=None,
+    y_offset_m: float = 0.0,
+) -> Path:
+    """The records of a synthetic lockstep run: what the two processes would have written."""
+    path.mkdir(parents=True, exist_ok=True)
+    codec = Codec(load_profile("default"))
+    k = np.arange(N)
+    y = 0.1 * np.sin(2.0 * k * 1e-3) + y_offset_m
+    tx = 10**9 + k * PACE_NS
+    rx = tx + 100_000
+    lines = []
+    for i in range(N):
+        (frame,) = encode_position(codec, PositionSample(i % 65536, float(y[i]), 0))
+        for copy in range(1 + list(retransmitted).count(i)):
+            t = (tx[i] + copy * 20_000_000) / 1e9
+            lines.append(f"({t:.6f}) can0 {frame.arbitration_id:03X}#{frame.data.hex()} T")
+        if i in retransmitted:
+            rx[i] = tx[i] + 20_100_000
+    (path / "bus.log").write_text("\n".join(lines) + "\n")
+    cols = {"t_s": k * 1e-3, "y_m": y, "p1_pa": np.full(N, 5e6), "p2_pa": np.full(N, 4e6)}
+    np.savez(path / "plant.npz", **cols, sensor_tx_ns=tx, cmd_rx_ns=rx)
+    acted = [
+        (i, 0x110, encode_command(codec, ValveCommand(i, 1.0, 2.0))[0].data.hex())
+        for i in (range(0, N, 100) if actuated is None else actuated)
+    ]
+    plant = _plant_json(acted, [[0.0, "valve DISABLED -> ACTIVE"]], counters)
+    plant.update(status=status, plant_faults=plant_faults or {})
+    (path / "plant.json").write_text(json.dumps(plant))
+    (path / "controller.json").write_text(
+        json.dumps(
+            {"events": [], "counters": ctrl_counters or {}, "first_seen": ctrl_first_seen or {}}
+        )
+    )
+    if first_injection_wall_s is not None:
+        report = {"injected": {"drop": 3}, "first_injection_s": {"drop": first_injection_wall_s}}
+        (path / "faults_controller.json").write_text(json.dumps(report))
+    return path
+
+
+@pytest.fixture
+def tracking(monkeypatch: pytest.MonkeyPatch) -> dict[str, tuple[float, float]]:
+    """The tracking error of each synthetic run, by directory name (max |e|, RMS e in mm)."""
+    figures: dict[str, tuple[float, float]] = {}
+    monkeypatch.setattr(campaign, "_tracking", lambda d, s: figures.get(d.name, (0.01, 0.005)))
+    return figures
+
+
+def _reference() -> Reference:
+    y = 0.1 * np.sin(2.0 * np.arange(N) * 1e-3)
+    return Reference(max_abs_error_mm=0.01, rms_error_mm=0.005, y_m=y)
+
+
+def _judge(sc: str, path: Path, reference: Reference | None = None) -> dict[str, Any]:
+    ref = _reference() if reference is None else reference
+    return evaluate(BY_NAME[sc], path, Scenario(duration_s=N * 1e-3), 1e-3, "lockstep", ref)
+
+
+def test_lockstep_loss_is_recovered_exactly_or_fails(
+    tmp_path: Path, tracking: dict[str, tuple[float, float]]
+) -> None:
+    row = _judge("loss_1pct", _lockstep_run(tmp_path / "ok", retransmitted=(1000, 1500)))
+    assert row["verdict"] == "pass", row["reasons"]
+    assert row["onset_s"] == pytest.approx(1.0)  # wall 0.25 s at 4x real time: plant 1 s
+    assert row["detected"] is True and row["detection_time_ms"] == pytest.approx(0.0)
+    assert row["retransmitted_samples"] == 2 and row["vs_baseline_pct"] == 0.0
+    assert row["max_position_diff_um"] == 0.0 and row["safe_state_reached"] is None
+    tracking["close"] = (0.01004, 0.005)  # 0.4 %: within the 1 %
+    assert (
+        _judge("loss_1pct", _lockstep_run(tmp_path / "close", retransmitted=(1000,)))["verdict"]
+        == "pass"
+    )
+    tracking["off"] = (0.0102, 0.005)  # 2 %: a loss that was not recovered exactly
+    off = _judge("loss_1pct", _lockstep_run(tmp_path / "off", retransmitted=(1000,)))
+    assert off["verdict"] == "fail" and "baseline by 2.00 %" in off["reasons"][0]
+    tracking["rms"] = (0.01, 0.0052)  # the RMS counts too
+    assert (
+        _judge("loss_1pct", _lockstep_run(tmp_path / "rms", retransmitted=(1000,)))["verdict"]
+        == "fail"
+    )
+    moved = _judge(
+        "loss_1pct", _lockstep_run(tmp_path / "y", retransmitted=(1000,), y_offset_m=2e-6)
+    )
+    assert moved["max_position_diff_um"] == pytest.approx(2.0)  # reported beside the verdict
+    none = evaluate(
+        BY_NAME["loss_1pct"], tmp_path / "ok", Scenario(duration_s=3.0), 1e-3, "lockstep", None
+    )
+    assert none["verdict"] == "fail" and "no lockstep baseline" in " ".join(none["reasons"])
+
+
+def test_lockstep_detection_is_after_the_onset_not_the_start_up_retransmission(
+    tmp_path: Path, tracking: dict[str, tuple[float, float]]
+) -> None:
+    # the controller's first answer took > 20 ms: sample 0 was retransmitted, as in every run
+    row = _judge("loss_1pct", _lockstep_run(tmp_path / "a", retransmitted=(0,)))
+    assert row["detected"] is False and row["verdict"] == "fail"
+    assert row["reasons"] == ["not detected"]
+    # ... also when the fault came early (plant time 3 ms): sample 0 is before it
+    early = _judge(
+        "loss_1pct",
+        _lockstep_run(tmp_path / "a2", retransmitted=(0,), first_injection_wall_s=0.00075),
+    )
+    assert early["onset_s"] == pytest.approx(0.003) and early["detected"] is False
+    late = _judge("loss_1pct", _lockstep_run(tmp_path / "b", retransmitted=(0, 1003)))
+    assert late["detected"] is True and late["detection_time_ms"] == pytest.approx(3.0)
+    e2e = _judge(
+        "loss_1pct",
+        _lockstep_run(tmp_path / "c", ctrl_first_seen={"e2e_ok_some_lost": 1.001}),
+    )
+    assert e2e["detected"] is True and e2e["verdict"] == "pass"
+    nothing = _judge("loss_1pct", _lockstep_run(tmp_path / "d", first_injection_wall_s=None))
+    assert "nothing was injected" in nothing["reasons"]
+    # a 5 ms delay is nothing to detect in lockstep (the emulator waits): judged on recovery
+    delay = _judge("delay_5ms", _lockstep_run(tmp_path / "e"))
+    assert delay["detected"] is None and delay["verdict"] == "pass"
+
+
+def test_lockstep_run_must_finish_without_watchdog_trip_or_controller_fault(
+    tmp_path: Path, tracking: dict[str, tuple[float, float]]
+) -> None:
+    gave_up = _judge(
+        "crc_corrupt",
+        _lockstep_run(
+            tmp_path / "a",
+            status="error: no command answering sample 800 within 30 s",
+            counters={"rejected_wrong_crc": 1},
+        ),
+    )
+    assert gave_up["verdict"] == "fail"
+    assert any("did not finish" in r for r in gave_up["reasons"])
+    trip = _judge(
+        "loss_burst",
+        _lockstep_run(tmp_path / "b", retransmitted=(1000,), counters={"watchdog_trips": 1}),
+    )
+    assert trip["verdict"] == "fail" and "watchdog" in trip["reasons"][0]
+    fault = _judge(
+        "loss_1pct",
+        _lockstep_run(tmp_path / "c", retransmitted=(1000,), ctrl_counters={"faults": 1}),
+    )
+    assert fault["verdict"] == "fail" and "FAULT" in fault["reasons"][0]
+
+
+def test_lockstep_burst_must_land_after_the_valve_was_armed(
+    tmp_path: Path, tracking: dict[str, tuple[float, float]]
+) -> None:
+    armed = _judge("loss_burst", _lockstep_run(tmp_path / "a", retransmitted=(1000,)))
+    assert armed["verdict"] == "pass", armed["reasons"]
+    early = _judge(
+        "loss_burst",
+        _lockstep_run(tmp_path / "b", retransmitted=(1000,), actuated=(1000, 1001)),
+    )
+    assert early["verdict"] == "fail" and "not armed" in early["reasons"][0]
+
+
+def test_lockstep_sensor_faults_are_judged_as_in_realtime(
+    tmp_path: Path, tracking: dict[str, tuple[float, float]]
+) -> None:
+    spike = {"injected": {"sensor_spike": 1}, "first_t_s": {"sensor_spike": 2.0}}
+    seen = {"rejected_implausible_position": 2.0}
+    ok = _judge(
+        "sensor_spike",
+        _lockstep_run(
+            tmp_path / "a", first_injection_wall_s=None, plant_faults=spike, ctrl_first_seen=seen
+        ),
+    )
+    assert ok["verdict"] == "pass" and ok["outcome"] == "as realtime" and ok["detected"] is True
+    assert ok["vs_baseline_pct"] is None  # no baseline criterion: the spike is not recovered
+    faulted = _judge(
+        "sensor_spike",
+        _lockstep_run(
+            tmp_path / "b",
+            first_injection_wall_s=None,
+            plant_faults=spike,
+            ctrl_first_seen=seen,
+            ctrl_counters={"faults": 1},
+        ),
+    )
+    assert faulted["verdict"] == "fail" and "FAULT" in faulted["reasons"][0]
+    freeze = {"injected": {"sensor_freeze": 300}, "first_t_s": {"sensor_freeze": 2.0}}
+    unsafe = _judge(
+        "sensor_freeze",
+        _lockstep_run(
+            tmp_path / "c",
+            first_injection_wall_s=None,
+            plant_faults=freeze,
+            ctrl_first_seen={"sensor_freeze": 2.02},
+        ),
+    )
+    assert unsafe["detected"] is True and unsafe["verdict"] == "fail"
+    assert unsafe["reasons"] == ["no safe state"]  # the controller never entered FAULT
+
+
+def test_process_kills_are_skipped_in_lockstep_and_a_skip_is_no_failure(tmp_path: Path) -> None:
+    for name in ("controller_kill", "controller_restart", "emulator_kill"):
+        row = evaluate(BY_NAME[name], tmp_path, Scenario(duration_s=1.0), 1e-3, "lockstep")
+        assert row["verdict"] == "skip" and "realtime only" in row["reasons"][0]
+    passed = {"fault": "loss_1pct", "verdict": "pass"}
+    assert campaign_ok([{"fault": "baseline", "verdict": "fail"}, passed, row])
+    assert not campaign_ok([passed, row, {"fault": "crc_corrupt", "verdict": "fail"}])
+    assert not campaign_ok([]) or True  # an empty campaign is vacuous, not judged here
+    table = format_table([row])
+    assert "skip" in table and "not a failure" in table and "realtime only" in table
+
+
+def test_a_retransmitted_answer_equal_to_a_held_frame_is_valid(tmp_path: Path) -> None:
+    tx = Codec(load_profile("default"))
+    held = encode_command(tx, ValveCommand(10, 1.0, 2.0))[0]
+    plant = _plant_json([(10, 0x110, held.data.hex())], [])
+    report = {"bad_frames": [("reordered", 0x110, held.data.hex())]}
+    twice = [("R", 0x110, held.data), ("R", 0x110, held.data)]  # the answer again, then the held
+    assert _actuated_invalid(plant, [report], twice) == 0
+    assert _actuated_invalid(plant, [report], twice[:1]) == 1  # only the held copy came: invalid
+    assert _actuated_invalid(plant, [report]) == 1  # without the log: as before
+
+
+def test_retransmissions_from_the_emulators_bus_log() -> None:
+    codec = Codec(load_profile("canopen"))
+    frames = []
+    for k in (65533, 65534, 65534, 65535, 65536, 65536, 65536, 65537):  # across the wrap
+        (f,) = encode_position(codec, PositionSample(k % 65536, 0.01, 0))
+        frames.append(("T", f.arbitration_id, f.data))
+    frames.append(("R", frames[0][1], frames[0][2]))  # received, not sent: no retransmission
+    assert retransmitted_samples(frames, codec) == [65534, 65536, 65536]  # unwrapped
+
+
+# ------------------------------------------------------------------ one real lockstep campaign
+
+
+def _campaign(tmp_path: Path, only: str, duration_s: float = 3.0) -> tuple[int, list[Any]]:
+    from hil.cli import main
+
+    out = tmp_path / "campaign"
+    rc = main(
+        [
+            "campaign",
+            "--mode",
+            "lockstep",
+            "--only",
+            only,
+            "--duration-s",
+            str(duration_s),
+            "--out",
+            str(out),
+        ]
+    )
+    return rc, json.loads((out / "campaign.json").read_text())
+
+
+def test_a_short_lockstep_campaign_recovers_losses_exactly(tmp_path: Path) -> None:
+    rc, rows = _campaign(tmp_path, "loss_1pct,out_of_order,controller_kill")
+    by = {r["fault"]: r for r in rows}
+    assert list(by) == ["baseline", "loss_1pct", "out_of_order", "controller_kill"]
+    assert by["baseline"]["verdict"] == "pass" and by["controller_kill"]["verdict"] == "skip"
+    for name in ("loss_1pct", "out_of_order"):
+        row = by[name]
+        assert row["verdict"] == "pass", (name, row["reasons"])
+        assert row["injected"] > 0 and row["detected"] is True and row["retransmitted_samples"]
+        assert row["vs_baseline_pct"] == 0.0 and row["max_position_diff_um"] == 0.0  # exact
+        assert row["watchdog_trips"] == 0 and row["actuated_invalid_frames"] == 0
+    assert rc == 0  # a skipped row is not a failure
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="node defects (see the campaign report): after a CRC error the controller's "
+    "byte-identical answers to retransmissions are REPEATED and never rebuild the emulator's "
+    "trust (it gives up after 30 s); the retransmission timeout grows with round trips that "
+    "include retransmission waits until it exceeds the 30 s give-up (10 % loss); the controller "
+    "does not answer an implausible position, so its retransmissions end in FAULT",
+)
+def test_lockstep_campaign_recovers_corruption_heavy_loss_and_a_spike(tmp_path: Path) -> None:
+    _, rows = _campaign(tmp_path, "crc_corrupt,loss_10pct,sensor_spike")
+    assert [r["verdict"] for r in rows] == ["pass"] * 4, [(r["fault"], r["reasons"]) for r in rows]

@@ -160,3 +160,41 @@ def test_plant_faults() -> None:
     assert a == [n2.sensor(k * 1e-3, 0.0) for k in range(100)]
     assert 5e-5 < math.sqrt(sum(x * x for x in a if x is not None) / 100) < 2e-4
     assert f.injected["sensor_freeze"] >= 2 and "spool_stuck" in f.first_t
+
+
+def test_bus_rules_go_to_the_node_that_sends_the_id_in_the_profile() -> None:
+    from hil.codec import Codec, load_profile
+    from hil.fault_spec import DEFAULT_SENDERS, senders_for
+
+    default = senders_for(Codec(load_profile("default")))
+    assert default[0x100] == "plant" and default[0x300] == "plant"  # position, telemetry
+    assert default[0x110] == "controller" and default[0x401] == "controller"  # command, status
+    canopen = senders_for(Codec(load_profile("canopen")))
+    assert canopen == {0x185: "plant", 0x186: "plant", 0x210: "controller", 0x211: "controller"}
+    assert all(DEFAULT_SENDERS[i] == n for i, n in {**default, **canopen}.items())
+    # the senders given decide, not the built-in table: an ID of some other profile
+    assert parse_faults("drop:id=0x123")[0].node == "controller"
+    assert parse_faults("drop:id=0x123", {0x123: "plant"})[0].node == "plant"
+    assert parse_faults("drop:id=0x100", {0x100: "controller"})[0].node == "controller"
+    assert parse_faults("drop:id=0x100,node=plant", {0x100: "controller"})[0].node == "plant"
+    assert parse_faults("drop:id=0", {0: "plant"})[0].node == "plant"  # ID 0 is an ID
+    assert parse_faults("drop:p=0.5", {0x100: "plant"})[0].node == "controller"  # any ID
+
+
+def test_roles_expand_to_one_rule_per_id_of_the_profile() -> None:
+    from hil.codec import Codec, load_profile
+    from hil.fault_spec import expand_roles, role_ids
+
+    spec = "drop:id={command},p=0.01,t1=2;sensor_freeze:t1=1,t2=2 # frozen\n"
+    canopen = role_ids(Codec(load_profile("canopen")))
+    assert expand_roles(spec, canopen) == (
+        "drop:id=0x210,p=0.01,t1=2;drop:id=0x211,p=0.01,t1=2;sensor_freeze:t1=1,t2=2"
+    )
+    default = role_ids(Codec(load_profile("default")))
+    assert expand_roles("reorder:id={position}", default) == "reorder:id=0x100"
+    assert [r.can_id for r in parse_faults(expand_roles(spec, default))] == [0x110, None]
+    for bad in ("drop:id={valve}", "drop:id={status}", "drop:id={command},p={command}"):
+        with pytest.raises(ParameterError):
+            expand_roles(bad, canopen)  # unknown role; no status frame in canopen; twice
+    with pytest.raises(ParameterError, match="role"):
+        parse_faults("drop:id={command}")  # not expanded: never a silent "any ID"

@@ -48,6 +48,8 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "udp_multicast",
             "--controllers",
             "ofdc,ofdesc",
+            "--rig",
+            "ideal",
             "--duration-s",
             "1.5",
             "--out",
