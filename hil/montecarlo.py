@@ -1443,6 +1443,13 @@ def finalise(
                 for p in study.parameters
             },
             "wire_profile": study.wire_profile,
+            "rig": dataclasses.asdict(sc.rig),  # nominal; a variant's own values are its columns
+            "valves": {
+                k: getattr(sc.plant, k)
+                for k in ("spool_bandwidth_hz", "spool_damping", "prv_time_constant_s")
+                if hasattr(sc.plant, k)
+            },
+            "compensation": getattr(study.config, "compensation", None),
         },
         **summarise(cols, study, names),
     }
