@@ -93,6 +93,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     scenario, config = scenario_from_args(args)
     names = parse_controllers(args.controllers)
+    if args.rig_cases or args.delays_samples or args.spool_bandwidths_hz:
+        return _rig_sweep(args, scenario, config, names)
     try:
         rates = [float(r) for r in args.rates.split(",") if r.strip()]
     except ValueError:
@@ -158,6 +160,45 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         plots.plot_sweep(sweep, out / "sweep.png")
     print(text)
     log(f"wrote {out / 'sweep.json'}, sweep.txt" + ("" if args.no_plots else ", sweep.png"))
+    return 0
+
+
+def _numbers(spec: str | None, what: str) -> list[float]:
+    if not spec:
+        return []
+    try:
+        return [float(v) for v in spec.split(",") if v.strip()]
+    except ValueError:
+        raise HilError(f"{what} needs comma-separated numbers, got {spec!r}") from None
+
+
+def _rig_sweep(args: argparse.Namespace, scenario: Any, config: Any, names: list[str]) -> int:
+    """The rig study (hil.rigstudy): the cases table and/or the delay and spool axes."""
+    from hil import rigstudy
+
+    out = prepare_out(args.out)
+    workers = _workers(args) if args.jobs else 1
+    written = []
+    if args.rig_cases:
+        log(f"hil sweep: the rig cases, {len(rigstudy.CASES)} x {len(names)} controllers x 2")
+        study = rigstudy.rig_cases(names, scenario, config, workers)
+        (out / "rig_cases.json").write_text(json.dumps(study, indent=2) + "\n")
+        text = rigstudy.format_cases(study)
+        (out / "rig_cases.txt").write_text(text + "\n")
+        print(text)
+        written += ["rig_cases.json", "rig_cases.txt"]
+    delays = [int(d) for d in _numbers(args.delays_samples, "--delays-samples")]
+    bands = _numbers(args.spool_bandwidths_hz, "--spool-bandwidths-hz")
+    if delays or bands:
+        delays = delays or [0, 1, 2, 3, 4, 5]
+        bands = bands or [300.0, 200.0, 150.0, 100.0, 80.0, 60.0, 40.0, 30.0, 20.0]
+        m = rigstudy.margins(names, scenario, config, delays, bands, workers)
+        (out / "rig_margins.json").write_text(json.dumps(m, indent=2) + "\n")
+        text = rigstudy.format_margins(m)
+        (out / "rig_margins.txt").write_text(text + "\n")
+        print(text)
+        written += ["rig_margins.json", "rig_margins.txt"]
+    log(f"wrote {', '.join(str(out / w) for w in written)}")
     return 0
 
 
@@ -252,6 +293,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--discretisations",
         default="exact",
         help="comma-separated observer discretisations to compare: exact,euler (default: exact)",
+    )
+    p.add_argument(
+        "--delays-samples",
+        default=None,
+        metavar="LIST",
+        help="sweep the delay of both commands instead of the rate, e.g. 0,1,2,3,4,5 (samples); "
+        "the paper's design and the compensated one side by side, and where each passes 0.1 mm",
+    )
+    p.add_argument(
+        "--spool-bandwidths-hz",
+        default=None,
+        metavar="LIST",
+        help="sweep the PDV spool bandwidth too, e.g. 300,200,150,100,80,60,40,30,20 (Hz)",
+    )
+    p.add_argument(
+        "--rig-cases",
+        action="store_true",
+        help="the rig-dynamics table instead of the rate sweep: delays, PRV lags, spools and "
+        "their combinations, every controller, paper's design / compensated (rig_cases.txt)",
     )
     p.add_argument("--out", default="out/sweep", help="output directory (default out/sweep)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figure")
