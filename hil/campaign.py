@@ -596,7 +596,8 @@ def evaluate(
             np.count_nonzero((plant["cmd_rx_ns"] > 0) & (rt_ns >= 5e6))
         )
         result["retransmitted_samples"] = None if retx is None else len(retx)
-        if reference is not None and outcome == RECOVERED:
+        finished = result["plant_status"] == "done"  # else the figures cover part of a run
+        if reference is not None and outcome == RECOVERED and finished:
             n = min(len(reference.y_m), len(y))
             if n:
                 diff = np.max(np.abs(y[:n] - reference.y_m[:n]))
@@ -625,7 +626,8 @@ def _judge(
     """Every criterion of the scenario (in its mode) that the row does not meet."""
     lock = mode == "lockstep"
     why: list[str] = []
-    if r.get("error"):
+    unfinished = lock and r["plant_status"] != "done"
+    if r.get("error") and not (unfinished and r["plant_status"]):  # else the status says why
         why.append(f"the run failed: {r['error']}")
     if pres is None and sc.kill_plant_at is None:
         why.append("no results from the emulator")
@@ -638,7 +640,7 @@ def _judge(
         why.append(f"{r['actuated_invalid_frames']} invalid frame(s) actuated")
     if r["end_stop_contact"]:
         why.append("end stop contact")
-    if lock and r["plant_status"] != "done":
+    if unfinished:
         why.append(f"the emulator did not finish (status {r['plant_status']})")
     if not lock or sc.lockstep.outcome == AS_REALTIME:
         if sc.timeout is not None:
@@ -669,6 +671,8 @@ def _judge(
     if sc.name != "baseline":
         if reference is None:
             why.append("no lockstep baseline to compare with")
+        elif unfinished:
+            pass  # nothing to compare: a part of a run
         elif r["vs_baseline_pct"] is None:
             why.append("no tracking error to compare with the baseline")
         elif r["vs_baseline_pct"] > 100.0 * BASELINE_TOLERANCE:
