@@ -273,3 +273,46 @@ def test_emulator_writes_its_results_when_terminated(tmp_path: Path) -> None:
     arrays = np.load(out / "plant.npz")
     assert len(arrays["t_s"]) == doc["samples"]
     assert (out / "bus.log").stat().st_size > 0
+
+
+def test_lockstep_with_the_realistic_rig_equals_offline(tmp_path: Path) -> None:
+    """Delays, spool, PRV lag and sensor in the emulator: lockstep HIL is hil sim with the same
+    rig (the controller compensating, as by default)."""
+    out = tmp_path / "rig"
+    proc = subprocess.run(
+        [
+            *HIL,
+            "run",
+            "--mode",
+            "lockstep",
+            "--rig",
+            "realistic",
+            "--controllers",
+            "ofdesc",
+            "--duration-s",
+            "1.0",
+            "--out",
+            str(out),
+            "--no-plots",
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads((out / "summary.json").read_text())
+    assert got["settings"]["rig"] == "realistic" and got["settings"]["command_delay_samples"] == 1
+    from hil.cli import build_parser
+    from hil.report import controller_metrics
+    from hil.scenario_args import scenario_from_args
+
+    args = build_parser().parse_args(["sim", "--rig", "realistic", "--duration-s", "1.0"])
+    sc, cfg = scenario_from_args(args)
+    ref = controller_metrics(
+        simulate("ofdesc", sc, cfg, quantisation=WireModel("default").quantisation())
+    )
+    c = got["controllers"]["OFDESC"]
+    assert c["max_abs_error_mm"] == pytest.approx(ref["max_abs_error_mm"], rel=0.01)
+    assert c["energy_kj"]["supply"] == pytest.approx(ref["energy_kj"]["supply"], rel=0.01)
+    assert c["timing"]["missed_samples"] == 0
