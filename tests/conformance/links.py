@@ -108,9 +108,9 @@ class ControllerLink:
     # ---- sending
 
     def send_raw(self, frame_id: int, data: bytes, *, extended: bool = False) -> Frame:
-        t = time.time()
+        t, mono = time.time(), time.monotonic()  # both taken before the frame leaves
         self.bus.send(message(frame_id, data, extended=extended))
-        f = Frame(t, time.monotonic(), "tx", frame_id, data, extended)
+        f = Frame(t, mono, "tx", frame_id, data, extended)
         self.frames.append(f)
         return f
 
@@ -181,9 +181,9 @@ class PlantLink:
                                  alive=alive, sample=k, raw=raw, crc=crc)
 
     def send_raw(self, frame_id: int, data: bytes) -> Frame:
-        t = time.time()
+        t, mono = time.time(), time.monotonic()  # both taken before the frame leaves
         self.bus.send(message(frame_id, data))
-        f = Frame(t, time.monotonic(), "tx", frame_id, data)
+        f = Frame(t, mono, "tx", frame_id, data)
         self.frames.append(f)
         return f
 
@@ -198,17 +198,27 @@ class PlantLink:
         self.send_raw(0x303, s)
 
     def collect(self, timeout: float, *, until_command: int | None = None,
-                extra: float = 0.0) -> list[Frame]:
-        """Frames received within ``timeout``; with ``until_command`` (a 16-bit counter), return
-        ``extra`` seconds after the ValveCommand carrying it arrived."""
+                with_status: bool = False, status_wait: float = 0.05) -> list[Frame]:
+        """Frames received within ``timeout``; with ``until_command`` (a 16-bit counter), stop
+        once the ValveCommand carrying it arrived (and, ``with_status``, the ControllerStatus
+        carrying it and a ControllerObserver after it, waited for ``status_wait`` at most)."""
         got: list[Frame] = []
         deadline = time.monotonic() + timeout
+        command = status = observer = False
         while (left := deadline - time.monotonic()) > 0:
             f = self.recv_frame(left)
             if f is None:
                 break
             got.append(f)
-            if (until_command is not None and f.frame_id == 0x110 and f.decoded is not None
-                    and f.decoded.sample == until_command):
-                deadline = min(deadline, time.monotonic() + extra)
+            if until_command is None or f.decoded is None:
+                continue
+            if f.frame_id == 0x110 and f.decoded.sample == until_command and not command:
+                command = True
+                deadline = min(deadline, time.monotonic() + status_wait)
+            elif f.frame_id == 0x400 and f.decoded.sample == until_command:
+                status = True
+            elif f.frame_id == 0x401 and status:
+                observer = True
+            if command and (not with_status or (status and observer)):
+                break
         return got

@@ -412,7 +412,7 @@ def _realtime_args(bus_spec: BusSpec, out: Path) -> list[str]:
     return [
         "plant", "--mode", "realtime", *bus_spec.args(), "--rate-hz", str(RATE_REALTIME),
         "--duration-s", str(REALTIME_SAMPLES / RATE_REALTIME), "--no-disturbance",
-        "--out", str(out), "--no-log",
+        "--out", str(out),  # with the bus log (OUT/bus.log), the other runs without
     ]
 
 
@@ -482,6 +482,7 @@ class Exchange:
     sent: bytes | None
     got: list[Any]  # Frames received after sending (until the answer, or the wait ran out)
     tag: str = ""
+    expected: bool = True  # the scenario expects an answer
 
     def commands(self) -> list[Any]:
         return [f for f in self.got if f.frame_id == 0x110]
@@ -502,11 +503,10 @@ class PlantDriver:
         self.link.send_raw(frame_id, data)
         if expect_answer:
             # the answer, then the status frames if k % 10 == 0 (they follow the command)
-            got = self.link.collect(wait, until_command=k % 65536,
-                                    extra=0.05 if k % 10 == 0 else 0.0)
+            got = self.link.collect(wait, until_command=k % 65536, with_status=k % 10 == 0)
         else:
             got = self.link.collect(wait)
-        ex = Exchange(k, data, got, tag)
+        ex = Exchange(k, data, got, tag, expect_answer)
         self.log.append(ex)
         return ex
 
@@ -638,13 +638,13 @@ def _drive_controller(run: Run, drv: PlantDriver) -> None:
         link.send_raw(0x100, data)
         if k % 10 == 0:
             link.send_valve_state(3 if i < 30 else 1)
-        got = link.collect(5.0, until_command=k % 65536, extra=0.05 if k % 10 == 0 else 0.0)
+        got = link.collect(2.0, until_command=k % 65536, with_status=k % 10 == 0)
         ex = Exchange(k, data, got, "valve-fault" if i < 30 else "valve-hold")
         drv.log.append(ex)
         log.append(ex)
         k += 1
     run.phases["valve_fault"] = {"from": fault_from, "log": log}
-    run.phases["end"] = {"last_k": k - 1}
+    run.phases["end"] = {"last_k": k - 1, "log": drv.log}
 
 
 TIMEOUT_START = 1000
@@ -663,9 +663,11 @@ def _timeout_drive(run: Run, link: Any, proc: Proc) -> None:
     silence = link.collect(0.075)  # no positions: the safe command, repeated
     run.phases["timeout"] = {"last_k": k - 1, "last": last, "last_tx": last_tx,
                              "silence": silence}
-    resumed = []
+    # the first position after the timeout: untrusted (section 2.1), so no answer is waited for
+    resumed = [drv.step(k, wait=0.002, expect_answer=False, tag="untrusted")]
+    k += 1
     for _ in range(60):
-        resumed.append(drv.step(k, wait=2.0))
+        resumed.append(drv.step(k, wait=0.2))
         k += 1
     run.phases["resumed"] = {"from": run.phases["timeout"]["last_k"] + 1, "log": resumed}
     t_last = time.monotonic()
@@ -702,6 +704,9 @@ CONTROLLER_DURATION = Scenario(
 
 
 def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
+    # section 6: it idles until the first position (up to 30 s), not --idle-timeout-s (0.3 s):
+    # listen for 0.5 s first (nothing may come: no command for a sample not received)
+    before = link.collect(0.5)
     log = []
     for k in range(CTRL_START, CTRL_START + 30):
         data = link.codec.encode("PositionSensor_TPDO1",
@@ -720,7 +725,7 @@ def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
             if {0x210, 0x211} <= ids:
                 break
         log.append(Exchange(k, data, got))
-    run.phases["canopen"] = {"log": log}
+    run.phases["canopen"] = {"log": log, "before": before}
     t_last = time.monotonic()
     run.rc = proc.wait(15.0)  # --idle-timeout-s ends it
     run.phases["canopen"]["exit_after_s"] = time.monotonic() - t_last
