@@ -33,7 +33,7 @@ mark() {
 }
 
 step "1. pytest -m socketcan tests/socketcan"
-"$py" -m pytest -p no:cacheprovider -m socketcan tests/socketcan -rs -v \
+"$py" -m pytest -p no:cacheprovider -m socketcan tests/socketcan tests/conformance -rs -v \
     --junitxml="$out/junit.xml"
 echo $? >"$out/pytest.rc"
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from .nodes import message
+from .nodes import SLOW, message
 from .wire import ACTIVE, AliveTx, Codec, Decoded, Unwrapper
 
 
@@ -71,7 +71,7 @@ class ControllerLink:
         self.frames.append(f)
         return f
 
-    def next_position(self, timeout: float = 2.0) -> Position | None:
+    def next_position(self, timeout: float = 2.0 * SLOW) -> Position | None:
         """The next position frame; telemetry received meanwhile is filed under the last k."""
         deadline = time.monotonic() + timeout
         while True:
@@ -198,7 +198,7 @@ class PlantLink:
         self.send_raw(0x303, s)
 
     def collect(self, timeout: float, *, until_command: int | None = None,
-                with_status: bool = False, status_wait: float = 0.05) -> list[Frame]:
+                with_status: bool = False, status_wait: float = 0.05 * SLOW) -> list[Frame]:
         """Frames received within ``timeout``; with ``until_command`` (a 16-bit counter), stop
         once the ValveCommand carrying it arrived (and, ``with_status``, the ControllerStatus
         carrying it and a ControllerObserver after it, waited for ``status_wait`` at most)."""

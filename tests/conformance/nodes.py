@@ -48,6 +48,20 @@ def vcan0_missing() -> str | None:
     return None
 
 
+def software_emulated() -> bool:
+    """True under QEMU's TCG software emulation (the CI VM of scripts/vcan_vm.py when the host
+    has no usable KVM): Python runs ~12-15x slower there and process starts ~50x slower, so the
+    wall-clock scenarios run at a lower rate (section 3 counts in samples, so the rules are the
+    same) and waits are longer."""
+    try:
+        return "QEMU TCG" in Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return False
+
+
+EMULATED = software_emulated()
+SLOW = 20.0 if EMULATED else 1.0  # how much longer to wait for anything
+
 _channels = itertools.count()
 
 
@@ -107,7 +121,7 @@ class Proc:
         with self._cond:
             self._cond.notify_all()
 
-    def wait_line(self, prefix: str, timeout: float = 60.0) -> tuple[int, str]:
+    def wait_line(self, prefix: str, timeout: float = 60.0 * SLOW) -> tuple[int, str]:
         """The first stdout line starting with ``prefix`` (blocks until it comes)."""
         deadline = time.monotonic() + timeout
         with self._cond:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from .links import ControllerLink, Position
-from .nodes import BusSpec, Proc, open_bus
+from .nodes import EMULATED, SLOW, BusSpec, Proc, open_bus
 from .wire import ACTIVE, HOLD, Codec
 
 RATE_LOCKSTEP = 1000.0
@@ -187,7 +187,7 @@ def _expect(p: Position | None, what: str) -> Position:
 
 
 def _drive_lockstep(run: Run, link: ControllerLink) -> None:
-    first = _expect(link.next_position(10.0), "sample 0")
+    first = _expect(link.next_position(10.0 * SLOW), "sample 0")
     p = first
     answers: dict[int, bytes] = {}  # k -> the valid answer the plant is expected to act upon
 
@@ -357,7 +357,7 @@ def _canopen_plant_args(bus_spec: BusSpec, out: Path) -> list[str]:
 
 
 def _canopen_plant_drive(run: Run, link: ControllerLink, proc: Proc) -> None:
-    p = _expect(link.next_position(10.0), "sample 0")
+    p = _expect(link.next_position(10.0 * SLOW), "sample 0")
     answers: dict[int, dict[str, bytes]] = {}
     incomplete: dict[str, dict[str, Any]] = {}
     while p.k < 90:
@@ -393,7 +393,7 @@ CANOPEN_PLANT = Scenario("plant-canopen", "plant", "HIL-PLANT-T0", _canopen_plan
 # that this suite (Python, on a noisy host) answers in time: T = 10 ms. Everything of the valve
 # is counted in samples (section 3), so the rate changes nothing of the rules.
 
-RATE_REALTIME = 100.0
+RATE_REALTIME = 20.0 if EMULATED else 100.0
 REALTIME_SAMPLES = 150
 # sample -> what this controller does (see realtime_plant)
 RT_UNSOLICITED = 30  # answer 30, then a command for 31 before 31 was sent
@@ -418,7 +418,7 @@ def _realtime_args(bus_spec: BusSpec, out: Path) -> list[str]:
 
 def _realtime_drive(run: Run, link: ControllerLink, proc: Proc) -> None:
     _drive_realtime(run, link)
-    run.rc = proc.wait(20.0)  # it stops by itself after --duration-s
+    run.rc = proc.wait(20.0 * SLOW)  # it stops by itself after --duration-s
 
 
 REALTIME_PLANT = Scenario("plant-realtime", "plant", "HIL-PLANT-T0", _realtime_args,
@@ -430,7 +430,7 @@ def _drive_realtime(run: Run, link: ControllerLink) -> None:
     answers: dict[int, bytes] = sent["answers"]
     first = True
     while True:
-        p = link.next_position(10.0 if first else 1.0)
+        p = link.next_position((10.0 if first else 1.0) * SLOW)
         if p is None:
             break
         if first:
@@ -456,7 +456,7 @@ def _drive_realtime(run: Run, link: ControllerLink) -> None:
                 sent["unsolicited"] = link.command(k + 1, HOLD, 0.0, 5.001)
         if k >= REALTIME_SAMPLES - 1:
             break
-    link.drain(0.3)
+    link.drain(0.3 * SLOW)
     run.phases["realtime"] = sent
 
 
@@ -500,6 +500,7 @@ class PlantDriver:
              frame_id: int = 0x100) -> Exchange:
         if data is None:
             data = self.link.position_frame(k, reference(k) + offset)
+        wait *= SLOW
         self.link.send_raw(frame_id, data)
         if expect_answer:
             # the answer, then the status frames if k % 10 == 0 (they follow the command)
@@ -638,7 +639,7 @@ def _drive_controller(run: Run, drv: PlantDriver) -> None:
         link.send_raw(0x100, data)
         if k % 10 == 0:
             link.send_valve_state(3 if i < 30 else 1)
-        got = link.collect(2.0, until_command=k % 65536, with_status=k % 10 == 0)
+        got = link.collect(2.0 * SLOW, until_command=k % 65536, with_status=k % 10 == 0)
         ex = Exchange(k, data, got, "valve-fault" if i < 30 else "valve-hold")
         drv.log.append(ex)
         log.append(ex)
@@ -648,6 +649,9 @@ def _drive_controller(run: Run, drv: PlantDriver) -> None:
 
 
 TIMEOUT_START = 1000
+# section 4: position_timeout_s, 20 ms by default (the option is left at its default); under
+# software emulation 200 ms, given explicitly
+POSITION_TIMEOUT_S = 0.2 if EMULATED else 0.02
 
 
 def _timeout_drive(run: Run, link: Any, proc: Proc) -> None:
@@ -660,7 +664,7 @@ def _timeout_drive(run: Run, link: Any, proc: Proc) -> None:
         k += 1
     last = drv.log[-1]
     last_tx = next(f for f in reversed(link.frames) if f.direction == "tx")
-    silence = link.collect(0.075)  # no positions: the safe command, repeated
+    silence = link.collect(3.75 * POSITION_TIMEOUT_S)  # no positions: the safe command, repeated
     run.phases["timeout"] = {"last_k": k - 1, "last": last, "last_tx": last_tx,
                              "silence": silence}
     # the first position after the timeout: untrusted (section 2.1), so no answer is waited for
@@ -671,13 +675,15 @@ def _timeout_drive(run: Run, link: Any, proc: Proc) -> None:
         k += 1
     run.phases["resumed"] = {"from": run.phases["timeout"]["last_k"] + 1, "log": resumed}
     t_last = time.monotonic()
-    run.rc = proc.wait(15.0)  # --idle-timeout-s ends it
+    run.rc = proc.wait(15.0 * SLOW)  # --idle-timeout-s ends it
     run.phases["resumed"]["exit_after_s"] = time.monotonic() - t_last
 
 
 # the controller with its default position timeout (20 ms)
 CONTROLLER_TIMEOUT = Scenario(
-    "controller-timeout", "controller", "HIL-CONTROLLER-READY", _ctrl_args("--idle-timeout-s", "0.5"),
+    "controller-timeout", "controller", "HIL-CONTROLLER-READY",
+    _ctrl_args("--idle-timeout-s", "0.5",
+               *(["--position-timeout-s", str(POSITION_TIMEOUT_S)] if EMULATED else [])),
     _plant_link, _timeout_drive)
 
 DURATION_SAMPLES = 20  # --duration-s 0.02 at 1 kHz
@@ -694,7 +700,7 @@ def _duration_drive(run: Run, link: Any, proc: Proc) -> None:
         if not log[-1].commands() and proc.wait(0.0) is not None:
             break
     run.phases["duration"] = {"log": log}
-    run.rc = proc.wait(15.0)
+    run.rc = proc.wait(15.0 * SLOW)
 
 
 CONTROLLER_DURATION = Scenario(
@@ -714,7 +720,7 @@ def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
                                  sample=k)
         link.send_raw(0x185, data)
         got: list[Any] = []
-        deadline = time.monotonic() + (10.0 if k == CTRL_START else 2.0)
+        deadline = time.monotonic() + (10.0 if k == CTRL_START else 2.0) * SLOW
         while (left := deadline - time.monotonic()) > 0:
             f = link.recv_frame(left)
             if f is None:
@@ -727,7 +733,7 @@ def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
         log.append(Exchange(k, data, got))
     run.phases["canopen"] = {"log": log, "before": before}
     t_last = time.monotonic()
-    run.rc = proc.wait(15.0)  # --idle-timeout-s ends it
+    run.rc = proc.wait(15.0 * SLOW)  # --idle-timeout-s ends it
     run.phases["canopen"]["exit_after_s"] = time.monotonic() - t_last
 
 

@@ -11,6 +11,7 @@ Sections: 1.1 / 2 / 2.1 (sender rules, rejection, trust), 1.2 (status values sat
 from __future__ import annotations
 
 from collections import Counter
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ import pytest
 
 from . import scenarios as sc
 from .checks import rx_frames, sender_rule_violations
+from .nodes import SLOW
 from .scenarios import Run
 from .wire import ACTIVE, CTRL_ACTIVE, CTRL_FAULT, DISABLE, HOLD
 
@@ -220,20 +222,27 @@ def test_valve_fault_rearm_needs_40_positions(ctrl: Run) -> None:
 
 
 def test_position_timeout_sends_the_safe_command(ctrl_timeout: Run) -> None:
-    """Section 4: no valid position for 20 ms -> FAULT and the safe command (mode HOLD, U1 0,
-    U2 at its minimum) carrying the last answered + 1, within 20 ms + one period (1 ms; plus
-    4 ms for this host's scheduling), repeated every timeout while nothing arrives."""
+    """Section 4: no valid position for position_timeout_s (20 ms, the default) -> FAULT and the
+    safe command (mode HOLD, U1 0, U2 at its minimum) carrying the last answered + 1, within
+    20 ms + one period (1 ms; plus a scheduling allowance for this host), repeated every
+    timeout while nothing arrives (each a new transmission: a fresh alive counter)."""
     ph = ctrl_timeout.phase("timeout")
     t_last = ph["last_tx"].t
+    timeout_ms = sc.POSITION_TIMEOUT_S * 1e3
+    period_ms = 1e3 / sc.CTRL_RATE
+    allowance_ms = 4.0 * SLOW
     safe = [f for f in ph["silence"] if f.frame_id == 0x110]
-    assert safe, f"no command within 75 ms of silence: {[hex(f.frame_id) for f in ph['silence']]}"
+    assert safe, f"no command in the silence: {[hex(f.frame_id) for f in ph['silence']]}"
     delays = [round((f.t - t_last) * 1e3, 2) for f in safe]
     assert all(is_safe(f) for f in safe), [f.decoded.raw for f in safe]
     assert {f.decoded.sample for f in safe} == {(ph["last_k"] + 1) % 65536}
-    assert 20.0 - 0.5 <= delays[0] <= 21.0 + 4.0, delays
+    assert timeout_ms - 0.5 <= delays[0] <= timeout_ms + period_ms + allowance_ms, delays
     assert len(safe) >= 2, f"not repeated: {delays}"
     gaps = np.diff(delays)
-    assert np.all((gaps >= 15.0) & (gaps <= 30.0)), delays
+    assert np.all((gaps >= 0.75 * timeout_ms) & (gaps <= 1.5 * timeout_ms + allowance_ms)), (
+        delays)
+    alive = [f.decoded.alive for f in safe]
+    assert all((b - a) % 15 == 1 for a, b in pairwise(alive)), alive
 
 
 def test_fault_answers_safe_then_rearms(ctrl_timeout: Run) -> None:

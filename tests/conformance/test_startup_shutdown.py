@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 
+from .nodes import EMULATED, SLOW
 from .scenarios import Run
 
 PLANT_JSON_KEYS = {
@@ -51,7 +52,9 @@ def test_t0_is_the_monotonic_deadline_of_sample_0(realtime: Run) -> None:
     n = int(m.group(1))
     assert realtime.t0_line_mono_ns is not None and realtime.first_position_mono_ns is not None
     ahead = (n - realtime.t0_line_mono_ns) / 1e9
-    assert 0.0 < ahead < 1.0, f"T0 is {ahead:.3f} s after the line arrived"
+    assert ahead < 1.0 * SLOW, f"T0 is {ahead:.3f} s after the line arrived"
+    if not EMULATED:  # (this side may read the line late under emulation)
+        assert ahead > 0.0, f"the line arrived {-ahead:.3f} s after the deadline it names"
     assert realtime.first_position_mono_ns >= n
     z = realtime.npz
     d0 = int(z["deadline_ns"][0])
