@@ -1074,6 +1074,26 @@ class Store:
             self._lock.close()
             self._lock = None
 
+    def log_invocation(
+        self, report: StudyReport, executor: Mapping[str, Any]
+    ) -> list[dict[str, Any]]:
+        """Append this invocation to runs.jsonl; every invocation so far (for wall_s totals)."""
+        path = self.out / "runs.jsonl"
+        entry = {
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "wall_s": report.wall_s,
+            "simulated_runs": report.simulated_runs,
+            "interrupted": report.interrupted,
+            "executor": dict(executor),
+        }
+        with path.open("a") as fh:
+            fh.write(json.dumps(entry) + "\n")
+        out = []
+        for line in path.read_text().splitlines():
+            with contextlib.suppress(ValueError):
+                out.append(json.loads(line))
+        return out
+
     def write_part(self, rows: Sequence[Mapping[str, Any]]) -> Path:
         """One finished batch, atomically (a killed run never leaves half a file)."""
         import pyarrow as pa
@@ -1169,44 +1189,51 @@ def run_study(
         raise ParameterError(
             f"unknown controller(s) {bad}; choose from {', '.join(CONTROLLER_NAMES)}"
         )
-    values = check_variants(study, range(variants))
     store = Store(out, study)
-    store.open()
     executor = executor or EmbeddedExecutor()
     report = StudyReport(variants * len(names), 0, 0, 0, False, 0.0)
     try:
-        done = store.done()
-        items = []
-        for i in range(variants):
-            todo = tuple(c for c in names if (i, c.upper()) not in done)
-            report.skipped_runs += len(names) - len(todo)
-            if todo:
-                items.append(BatchItem(i, values[i], todo))
-        todo_runs = sum(len(it.controllers) for it in items)
-        size = batch_size or batch_size_for(study, len(names), len(items), executor.workers)
-        tasks = [
-            BatchTask(study, tuple(items[k : k + size]), tuple(names))
-            for k in range(0, len(items), size)
-        ]
-        if progress:
-            log(
-                f"hil montecarlo: {variants} variants x {len(names)} controllers "
-                f"({', '.join(n.upper() for n in names)}), {len(study.parameters)} parameters, "
-                f"seed {study.seed}; {report.skipped_runs} runs already in {out}, {todo_runs} to "
-                f"run in {len(tasks)} batches of {size} variants on {executor.kind} "
-                f"({executor.workers} workers)"
-            )
-        if tasks:
-            report.interrupted = _execute(
-                store, executor, tasks, todo_runs, report, progress, on_batch
-            )
+        values = check_variants(study, range(variants))
+        store.open()
+        try:
+            done = store.done()
+            items = []
+            for i in range(variants):
+                todo = tuple(c for c in names if (i, c.upper()) not in done)
+                report.skipped_runs += len(names) - len(todo)
+                if todo:
+                    items.append(BatchItem(i, values[i], todo))
+            todo_runs = sum(len(it.controllers) for it in items)
+            size = batch_size or batch_size_for(study, len(names), len(items), executor.workers)
+            tasks = [
+                BatchTask(study, tuple(items[k : k + size]), tuple(names))
+                for k in range(0, len(items), size)
+            ]
+            if progress:
+                log(
+                    f"hil montecarlo: {variants} variants x {len(names)} controllers "
+                    f"({', '.join(n.upper() for n in names)}), {len(study.parameters)} parameters, "
+                    f"seed {study.seed}; {report.skipped_runs} runs already in {out}, "
+                    + (
+                        f"{todo_runs} to run in {len(tasks)} batches of {size} variants on "
+                        f"{executor.kind} ({executor.workers} workers)"
+                        if tasks
+                        else "nothing to run"
+                    )
+                )
+            if tasks:
+                report.interrupted = _execute(
+                    store, executor, tasks, todo_runs, report, progress, on_batch
+                )
+        finally:
+            executor.close()  # the workers go first: Ctrl-C leaves nothing running
+        report.wall_s = time.perf_counter() - t0
+        report.summary = finalise(
+            store, study, names, variants, report, executor.describe(), plots=plots
+        )
     finally:
         executor.close()
         store.close()
-    report.wall_s = time.perf_counter() - t0
-    report.summary = finalise(
-        store, study, names, variants, report, executor.describe(), plots=plots
-    )
     return report
 
 
@@ -1374,8 +1401,9 @@ def summarise(
         s: dict[str, Any] = {"max_abs_error_mm": {}}
         for pname in study.names:
             s["max_abs_error_mm"][pname] = spearman(cols[pname][ok].astype(np.float64), err)
-        if name != "OFDC" and np.any(np.isfinite(saving)):  # OFDC's own saving is 0 by definition
-            s[SAVING] = {p: spearman(cols[p][ok].astype(np.float64), saving) for p in study.names}
+        rho = {p: spearman(cols[p][ok].astype(np.float64), saving) for p in study.names}
+        if any(r is not None for r in rho.values()):  # not where the saving is constant (0)
+            s[SAVING] = rho
         sens[name] = s
     comparison: dict[str, Any] = {}
     if "OFDESC" in per and "OFDC" in per:
@@ -1397,6 +1425,7 @@ def finalise(
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
+    history = store.log_invocation(report, executor)
     table = store.read()
     cols = assemble(table, names, variants)
     schema = store.schema.append(pa.field(SAVING, pa.float64()))
@@ -1413,7 +1442,9 @@ def finalise(
         "variants": int(present),
         "failed": int(failed_variants),
         "failed_runs": int(np.count_nonzero(cols["failed"])),
-        "wall_s": report.wall_s,
+        "wall_s": report.wall_s,  # this invocation
+        "wall_s_all_invocations": sum(h["wall_s"] for h in history),
+        "invocations": len(history),
         "complete": bool(len(cols["variant"]) == variants * len(names)),
         "interrupted": report.interrupted,
         "requested_variants": variants,
