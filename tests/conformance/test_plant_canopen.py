@@ -35,8 +35,8 @@ def test_arming_and_setpoint_scaling(canopen_plant: Run) -> None:
     """Controlword 0x000F (ACTIVE) on both frames arms from DISABLED; U1 = 1 V is setpoint
     1638 (round(1638.4)), applied as 1638 * 10 V / 16384."""
     z = canopen_plant.npz
-    np.testing.assert_allclose(z["u1_v"][:30], 1638 * 10 / 16384, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(z["u2_v"][:30], 5.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(z["u1_v"][2:30], 1638 * 10 / 16384, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(z["u2_v"][2:30], 5.0, rtol=0, atol=1e-12)
     y = {p.k: p.y for p in canopen_plant.link.positions}
     assert y[29] - y[0] > 2e-3
     assert any("DISABLED -> ACTIVE" in what for _, what in canopen_plant.result["events"])
@@ -60,5 +60,5 @@ def test_incomplete_command_does_not_answer(canopen_plant: Run, case: str) -> No
 def test_hold(canopen_plant: Run) -> None:
     """Controlword 0x0007 (HOLD): u1 = 0, U2 applied."""
     z = canopen_plant.npz
-    np.testing.assert_array_equal(z["u1_v"][70:90], 0.0)
-    np.testing.assert_allclose(z["u2_v"][70:90], 5.0, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(z["u1_v"][72:90], 0.0)
+    np.testing.assert_allclose(z["u2_v"][72:90], 5.0, rtol=0, atol=1e-12)

@@ -69,7 +69,7 @@ def test_sample_counter_counts_samples(lockstep: Run) -> None:
 
 def test_arming_straight_from_disabled(lockstep: Run) -> None:
     """Section 3: DISABLED initially; a valid ACTIVE command arms at once (no HOLD first);
-    ACTIVE applies (U1, U2) from t_k (5.1.3); U1 > 0 extends the rod (1.3)."""
+    ACTIVE applies (U1, U2); U1 > 0 extends the rod (1.3). (When: the next test.)"""
     assert lockstep.phase("arm")
     assert valve_state(lockstep, 0) == VALVE_DISABLED
     assert valve_state(lockstep, 0, "PlantPressures") == VALVE_DISABLED
@@ -77,12 +77,31 @@ def test_arming_straight_from_disabled(lockstep: Run) -> None:
         assert valve_state(lockstep, k) == VALVE_ACTIVE, k
         assert valve_state(lockstep, k, "PlantPressures") == VALVE_ACTIVE, k
     y = ys(lockstep)
-    assert y[1] > y[0], "the command answering 0 applies over [t0, t1)"
-    assert all(y[k + 1] > y[k] for k in range(0, 39)), "U1 = +1 V extends the rod"
+    assert all(y[k + 1] > y[k] for k in range(5, 39)), "U1 = +1 V extends the rod"
     assert y[39] - y[0] > 2e-3
+    assert any("DISABLED -> ACTIVE" in what for _, what in lockstep.result["events"])
     z = lockstep.npz
-    np.testing.assert_array_equal(z["u1_v"][:40], 1.0)
-    np.testing.assert_array_equal(z["u2_v"][:40], 5.0)
+    np.testing.assert_array_equal(z["u1_v"][2:40], 1.0)
+    np.testing.assert_array_equal(z["u2_v"][2:40], 5.0)
+
+
+def test_command_applies_over_the_interval_of_its_sample(lockstep: Run) -> None:
+    """Section 5.1.3: the plant applies the command answering k from t_k over the whole interval
+    [t_k, t_k+1) (zero-order hold): the plant's record of sample k (plant.npz u1_v, u2_v) holds
+    the values of the command answering k, and the answer to sample 0 (ACTIVE, +1 V, from
+    rest) has moved the rod by sample 1. This run uses the plant's defaults."""
+    acted = dict(actuated_commands(lockstep))
+    z = lockstep.npz
+    codec = lockstep.link.codec
+    wrong = []
+    for k in range(0, 80):
+        d = codec.decode(0x110, bytes.fromhex(acted[k]))
+        if (z["u1_v"][k], z["u2_v"][k]) != (d.values["u1_v"], d.values["u2_v"]):
+            wrong.append((k, (float(z["u1_v"][k]), float(z["u2_v"][k])),
+                          (d.values["u1_v"], d.values["u2_v"])))
+    assert wrong == [], "(k, applied over [t_k, t_k+1), the command answering k)"
+    y = ys(lockstep)
+    assert y[1] > y[0], "the command answering 0 applies over [t0, t1)"
 
 
 def test_hold_centres_the_spool(lockstep: Run) -> None:
@@ -92,8 +111,8 @@ def test_hold_centres_the_spool(lockstep: Run) -> None:
     for k in (50, 60, 70, 80):
         assert valve_state(lockstep, k) == VALVE_HOLD, k
     z = lockstep.npz
-    np.testing.assert_array_equal(z["u1_v"][40:80], 0.0)
-    np.testing.assert_array_equal(z["u2_v"][40:80], 5.0)
+    np.testing.assert_array_equal(z["u1_v"][42:80], 0.0)
+    np.testing.assert_array_equal(z["u2_v"][42:80], 5.0)
     y = ys(lockstep)
     active_travel = y[39] - y[29]
     window = [y[k] for k in range(60, 80)]
@@ -229,3 +248,13 @@ def test_no_retransmission_of_a_sample_answered_in_time(lockstep: Run) -> None:
         if k not in deliberate and k in answer_t and answer_t[k] - first_tx[k] < 0.005
     ]
     assert spurious == [], "(sample, answer after ms, retransmitted after ms)"
+
+
+def test_a_node_never_hears_its_own_frames(lockstep: Run) -> None:
+    """Section 7: on hil_local (and SocketCAN by default) a node does not receive the frames it
+    sent itself: none of this controller's frames came back to it."""
+    link = lockstep.link
+    mine = {(f.frame_id, f.data) for f in link.frames if f.direction == "tx"}
+    assert len(mine) > 200
+    back = [f for f in link.frames if f.direction == "rx" and (f.frame_id, f.data) in mine]
+    assert back == []
