@@ -19,7 +19,14 @@ assumes an ID.
 Realtime. Times are measured from the data, not from the wall clock of the injection: the
 onset is the first injection, and the safe-state time is the time from the last valid input the
 node had to the moment it entered its safe state, which is exactly what its timeout promises to
-bound. Fault windows start at ``ONSET_S`` and last 1.5 s (delays 0.3 s).
+bound. Fault windows start at ``ONSET_S`` and last 1.5 s (delays 0.3 s). Every time the nodes
+record (first_seen, events) is plant time, while the fault bus and the process kills count wall
+seconds from the first frame; the two differ by the emulator's slips (plant time pauses while
+the host stalls it), so the onset is mapped to plant time through the emulator's record of when
+each sample went out (the controller's record when the emulator was killed). Detection counts
+the first evidence from 50 ms before the onset; a timeout the controller had at start-up is not
+evidence of a later fault. The emulator_kill detection time is in plant time, which stops with
+the emulator (about 0); its safe-state time is the wall time from the last position.
 
 Lockstep. The emulator advances sample k+1 only after the command answering k arrived; a lost
 sample or answer is recovered by retransmitting the sample (same sample counter and value, a
@@ -428,13 +435,26 @@ def retransmitted_samples(frames: list[tuple[str, int, bytes]], codec: Codec) ->
 
 
 def _plant_time(tx_ns: np.ndarray, wall_s: float, period_s: float) -> float:
-    """The plant time of the sample in progress ``wall_s`` after the emulator's first frame
-    (lockstep: plant time and wall time have no fixed relation)."""
-    sent = tx_ns[tx_ns > 0]
+    """The plant time of the sample in progress ``wall_s`` after the emulator sent its first
+    sample (``tx_ns``: when each sample went out, 0 if never). Plant time is not wall time: in
+    lockstep they have no fixed relation, in realtime the emulator's slips (host stalls) pause
+    plant time, and every time the nodes record is plant time."""
+    sent = np.flatnonzero(tx_ns > 0)
     if sent.size == 0:
         return wall_s
-    k = int(np.searchsorted(sent, sent[0] + wall_s * 1e9, side="right")) - 1
-    return max(k, 0) * period_s
+    i = int(np.searchsorted(tx_ns[sent], tx_ns[sent[0]] + wall_s * 1e9, side="right")) - 1
+    return int(sent[max(i, 0)]) * period_s
+
+
+def _controller_time(ctrl: dict[str, np.ndarray], wall_s: float, period_s: float) -> float:
+    """The same from the controller's record, when the emulator left none (it was killed): the
+    last sample it received by ``wall_s`` after its first."""
+    rx, k = ctrl.get("rx_ns"), ctrl.get("k")
+    if rx is None or k is None or not np.any(rx > 0):
+        return wall_s
+    got = rx > 0
+    upto = k[got][rx[got] <= rx[got].min() + wall_s * 1e9]
+    return int(upto.max()) * period_s if upto.size else wall_s
 
 
 def _tracking(directory: Path, scenario: Any) -> tuple[float | None, float | None]:
@@ -501,23 +521,34 @@ def evaluate(
     injected += sum((pres or {}).get("plant_faults", {}).get("injected", {}).values())
     injected += sum(1 for t in (sc.kill_controller_at, sc.kill_plant_at) if t is not None)
     # the fault's onset: its first injection if one was recorded (a random loss starts with the
-    # first frame actually lost), else the scheduled time (process kills). The fault bus counts
-    # in wall seconds from its first frame: in lockstep that is mapped to plant time.
+    # first frame actually lost), else the scheduled time (process kills). The fault bus and the
+    # process kills count in wall seconds from the first frame: mapped to plant time, the time
+    # of every record (in realtime they differ by the emulator's slips, in lockstep entirely).
+    ctrl = (
+        dict(np.load(directory / "controller.npz"))
+        if (directory / "controller.npz").exists()
+        else None
+    )
+
+    def at(wall_s: float) -> float:
+        if plant is not None and "sensor_tx_ns" in plant:
+            return _plant_time(plant["sensor_tx_ns"], wall_s, period_s)
+        return wall_s if ctrl is None else _controller_time(ctrl, wall_s, period_s)
+
     walls = [t for r in fault_reports if r for t in r.get("first_injection_s", {}).values()]
-    if lock and plant is not None:
-        firsts = [_plant_time(plant["sensor_tx_ns"], t, period_s) for t in walls]
-    else:
-        firsts = walls
+    walls += [t for t in (sc.kill_controller_at, sc.kill_plant_at) if t is not None]
+    firsts = [at(t) for t in walls]
     firsts += list((pres or {}).get("plant_faults", {}).get("first_t_s", {}).values())
     onset = min(firsts) if firsts else ONSET_S
+    restart_s = None if sc.restart_controller_at is None else at(sc.restart_controller_at)
     # lockstep: the mapping counts from the emulator's first frame, which no fault bus saw later
     # than it happened, so it never puts the onset after the sample it was in: no tolerance
     tol = 0.0 if lock else 0.05
     plant_seen = dict((pres or {}).get("first_seen", {}))
     ctrl_seen = dict((cres or {}).get("first_seen", {}))
-    if cres:
+    if cres:  # the first timeout after the onset (one at start-up belongs to the machine)
         for _, t, what in cres.get("events", []):
-            if what.startswith("FAULT: no valid position"):
+            if what.startswith("FAULT: no valid position") and t >= onset - tol:
                 ctrl_seen.setdefault("position_timeout", t)
     plant_events = (pres or {}).get("events", [])
     trips = [t for t, what in plant_events if what.startswith("watchdog") and t >= onset - 0.05]
@@ -558,6 +589,7 @@ def evaluate(
         "spec": sc.raw_spec(mode) if spec is None else spec,
         "injected": injected,
         "onset_s": onset if firsts else None,
+        "restart_s": restart_s,
         "detected": detected,
         "detection_time_ms": detection_ms,
         "safe_state_reached": safe,
@@ -590,7 +622,7 @@ def evaluate(
         result["max_pressure_bar"] = (
             float(max(np.max(plant["p1_pa"]), np.max(plant["p2_pa"]))) / 1e5
         )
-    if lock and plant is not None:
+    if lock and plant is not None and "cmd_rx_ns" in plant and "sensor_tx_ns" in plant:
         rt_ns = plant["cmd_rx_ns"] - plant["sensor_tx_ns"]
         result["answers_5ms_or_later"] = int(
             np.count_nonzero((plant["cmd_rx_ns"] > 0) & (rt_ns >= 5e6))
@@ -654,9 +686,8 @@ def _judge(
             elif ms is None or limit is None or ms > limit:
                 why.append(f"safe state after {ms} ms (limit {limit} ms)")
         if sc.restart_controller_at is not None:
-            rearmed = any(
-                "re-armed" in what for t, what in plant_events if t > sc.restart_controller_at
-            )
+            restart = r.get("restart_s") or sc.restart_controller_at
+            rearmed = any("re-armed" in what for t, what in plant_events if t > restart)
             r["rearmed_after_restart"] = rearmed
             if not rearmed:
                 why.append("not re-armed after the restart")

@@ -428,3 +428,44 @@ def test_a_short_lockstep_campaign_recovers_losses_exactly(tmp_path: Path) -> No
 def test_lockstep_campaign_recovers_corruption_heavy_loss_and_a_spike(tmp_path: Path) -> None:
     _, rows = _campaign(tmp_path, "crc_corrupt,loss_10pct,sensor_spike")
     assert [r["verdict"] for r in rows] == ["pass"] * 4, [(r["fault"], r["reasons"]) for r in rows]
+
+
+# ------------------------------------------------------------------ realtime: plant time
+
+
+def test_realtime_onset_is_in_plant_time_across_the_emulators_slips(tmp_path: Path) -> None:
+    k = np.arange(4000)
+    slipped_ns = np.where(k >= 1000, 100_000_000, 0)  # a host stall of 100 ms at 1 s
+    tx = 10**9 + k * 1_000_000 + slipped_ns
+    cols = {"t_s": k * 1e-3, "y_m": np.zeros(4000), "p1_pa": np.zeros(4000)}
+    np.savez(tmp_path / "plant.npz", **cols, p2_pa=np.zeros(4000), sensor_tx_ns=tx)
+    plant = _plant_json([], [], first_seen={"rejected_wrong_crc": 1.901})
+    (tmp_path / "plant.json").write_text(json.dumps({**plant, "status": "done"}))
+    (tmp_path / "controller.json").write_text(
+        json.dumps({"events": [], "counters": {}, "first_seen": {}})
+    )
+    report = {"injected": {"corrupt": 3}, "first_injection_s": {"corrupt": 2.0}}
+    (tmp_path / "faults_controller.json").write_text(json.dumps(report))
+    row = evaluate(BY_NAME["crc_corrupt"], tmp_path, Scenario(duration_s=4.0), 1e-3)
+    # 2.0 s of wall clock after the first frame is plant time 1.9 s: the rejection 1 ms later
+    assert row["onset_s"] == pytest.approx(1.9) and row["detected"] is True
+    assert row["detection_time_ms"] == pytest.approx(1.0) and row["verdict"] == "pass"
+
+
+def test_emulator_kill_is_detected_by_the_timeout_after_it_not_at_start_up(
+    tmp_path: Path,
+) -> None:
+    k = np.arange(1900)
+    rx = 10**9 + k * 1_000_000
+    np.savez(tmp_path / "controller.npz", k=k, rx_ns=rx)  # the emulator left no records
+    events = [
+        [int(rx[0]) + 20_000_000, 0.0, "FAULT: no valid position for 20 ms"],  # start-up
+        [int(rx[-1]) + 20_500_000, 1.899, "FAULT: no valid position for 20 ms"],
+    ]
+    (tmp_path / "controller.json").write_text(
+        json.dumps({"events": events, "counters": {"faults": 2}, "first_seen": {}})
+    )
+    row = evaluate(BY_NAME["emulator_kill"], tmp_path, Scenario(duration_s=4.0), 1e-3)
+    assert row["onset_s"] == pytest.approx(1.899)  # the last sample out before the kill
+    assert row["detected"] is True and row["safe_state_time_ms"] == pytest.approx(20.5)
+    assert row["verdict"] == "pass", row["reasons"]
