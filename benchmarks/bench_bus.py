@@ -1,6 +1,6 @@
-"""Benchmark of the bus transports: the 1 kHz floor ping-pong (hil.floor) over each of them.
+"""Benchmark of the bus transports: the 1 kHz floor ping-pong (hil.rt.floor) over each of them.
 
-Two fresh processes per case (hil.floor.measure_floor): python-can's udp_multicast, hil_local
+Two fresh processes per case (hil.rt.floor.measure_floor): python-can's udp_multicast, hil_local
 (with each receive wait strategy, and with/without spinning before the deadline), and, as
 references without python-can, bare AF_UNIX datagram sockets and bare loopback UDP. Prints a
 table (round trip p50/p99, missed %) and writes JSON with the machine's description.
@@ -21,9 +21,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from hil.bus import BusConfig, free_udp_port, new_run_channel
-from hil.floor import measure_floor, raw_channel
-from hil.rt import RealtimeOptions, machine_info, parse_cpus
+from hil.bus.config import BusConfig, free_udp_port, new_run_channel
+from hil.rt.floor import measure_floor, raw_channel
+from hil.rt.settings import RealtimeOptions, machine_info, parse_cpus
 
 # (label, interface, wait strategy, spin before the deadline in us)
 CASES: tuple[tuple[str, str, str, float], ...] = (
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     table = format_table(runs)
     print(table)
     doc = {
-        "benchmark": "bench_bus: 1 kHz floor ping-pong between two processes (hil.floor)",
+        "benchmark": "bench_bus: 1 kHz floor ping-pong between two processes (hil.rt.floor)",
         "started_utc": started,
         "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": " ".join(["python", "benchmarks/bench_bus.py", *(argv or sys.argv[1:])]),

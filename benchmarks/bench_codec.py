@@ -2,13 +2,13 @@
 
 "before" is the pure-Python codec of git revision ``--baseline`` (default 9df4d10, the last one
 before the numba kernels), loaded from ``git show`` under another module name next to the
-current one; "after" is the working tree's :mod:`hil.codec`. Both run in the same process,
+current one; "after" is the working tree's :mod:`hil.wire.codec`. Both run in the same process,
 interleaved in rounds, on the same values; figures are medians of per-call times
 (time.perf_counter_ns) in microseconds. Compare them as ratios within one run: the machines
 are shared and noisy.
 
 Compile times are measured in fresh subprocesses: "cold" with an empty numba cache directory
-(NUMBA_CACHE_DIR), then "cached" reusing it, each reporting the import of hil.codec, the
+(NUMBA_CACHE_DIR), then "cached" reusing it, each reporting the import of hil.wire.codec, the
 construction of a Codec (which runs Codec.warm_up: the compile or the cache load) and the first
 encode + decode after it.
 
@@ -56,7 +56,7 @@ sys.path.insert(0, str(ROOT))
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hil import codec as new_codec  # noqa: E402
+from hil.analysis.resolution import codec as new_codec  # noqa: E402
 
 BASELINE = "9df4d10"
 COMMAND = {"u1_v": -3.21, "u2_v": 2.38, "mode": 2}
@@ -85,12 +85,12 @@ def load_baseline(rev: str) -> ModuleType:
 
     load("_old_hil_e2e", "hil/e2e.py", show("hil/e2e.py"))
     src = show("hil/codec.py")
-    if "from hil.e2e import" not in src:
-        raise RuntimeError(f"{rev}:hil/codec.py does not import hil.e2e as expected")
+    if "from hil.wire.e2e import" not in src:
+        raise RuntimeError(f"{rev}:hil/codec.py does not import hil.wire.e2e as expected")
     return load(
         "_old_hil_codec",
         "hil/codec.py",
-        src.replace("from hil.e2e import", "from _old_hil_e2e import"),
+        src.replace("from hil.wire.e2e import", "from _old_hil_e2e import"),
     )
 
 
@@ -160,7 +160,8 @@ def bench(old: ModuleType | None, calls: int, rounds: int) -> dict[str, Any]:
 COMPILE_PROBE = r"""
 import json, time
 t0 = time.perf_counter()
-from hil.codec import Codec, load_profile
+from hil.wire.codec import Codec
+from hil.wire.profile import load_profile
 t1 = time.perf_counter()
 profile = load_profile("default")
 t2 = time.perf_counter()

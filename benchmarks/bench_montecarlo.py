@@ -36,7 +36,7 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from hil.rt import machine_info
+from hil.rt.settings import machine_info
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_S = 60.0
@@ -138,7 +138,7 @@ def main() -> int:
         [
             sys.executable,
             "-c",
-            "from hil.sim import Scenario, simulate; simulate('ofdesc', Scenario(duration_s=0.01))",
+            "from hil.analysis.sim import Scenario, simulate; simulate('ofdesc', Scenario(duration_s=0.01))",
         ],
         cwd=ROOT,
         capture_output=True,

@@ -1,6 +1,6 @@
 """Benchmark of the offline simulation and of the compiled steps. Prints a table, writes JSON.
 
-* per controller: the paper's 10 s scenario through ``hil.sim.simulate`` (compiled whole loop),
+* per controller: the paper's 10 s scenario through ``hil.analysis.sim.simulate`` (compiled whole loop),
   median wall time over ``--repeats`` runs and the factor over real time ("compute only": the
   kernels are compiled and loaded before the first timed run);
 * the compiled control step and one plant sample (10 RK4 sub-steps) called from Python, per
@@ -32,15 +32,16 @@ from pathlib import Path
 import numpy as np
 
 from controller import CONTROLLER_NAMES, ControllerConfig, make_controller
-from hil.rt import machine_info
-from hil.sim import Scenario, simulate
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
+from hil.rt.settings import machine_info
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.hydraulics import params_array
 
 ROOT = Path(__file__).resolve().parent.parent
 FIRST_SAMPLE = (
     "import time; t = time.perf_counter(); "
-    "from hil.sim import Scenario, simulate; simulate('ofdesc', Scenario(duration_s=0.002)); "
+    "from hil.analysis.sim import Scenario, simulate; simulate('ofdesc', Scenario(duration_s=0.002)); "
     "print(time.perf_counter() - t)"
 )
 

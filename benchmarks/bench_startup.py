@@ -31,7 +31,9 @@ from typing import Any
 
 READY = "HIL-CONTROLLER-READY"
 # Modules that a controller binary must not import (prefixes).
-FORBIDDEN = ("matplotlib", "plant_emulator.model", "plant_emulator.integrator", "hil.sim")
+FORBIDDEN = (
+    "matplotlib", "plant_emulator.model", "plant_emulator.integrator", "hil.sim", "hil.analysis.sim",
+)  # fmt: skip
 
 
 def _env(checkout: Path) -> dict[str, str]:

@@ -121,15 +121,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.controllers import CONTROLLER_NAMES, ControllerConfig
-from hil.scenario_args import (
-    ProgressBar,
-    add_scenario_options,
-    log,
-    parse_controllers,
-    prepare_out,
-    scenario_from_args,
-)
-from hil.sim import Quantisation, Scenario, SimResult, simulate
+from hil.analysis.sim import Quantisation, simulate
+from hil.cli.options import parse_controllers, prepare_out
+from hil.cli.progress import ProgressBar, log
+from hil.cli.scenario import add_scenario_options, scenario_from_args
+from hil.core.records import SimResult
+from hil.core.scenario import Scenario
 from plant_emulator.errors import ParameterError
 from plant_emulator.params import BAR, PlantParams
 
@@ -164,7 +161,7 @@ class RigSetting:
     path>``; the first group whose paths all exist is used, and all of its paths get the drawn
     value (``rig.command_delay_s`` sets both commands' delays). A setting none of whose groups
     exists is reserved: a clear ParameterError until the model has it. ``quant_row``: a row of
-    the wire's resolution table (:class:`hil.sim.Quantisation`), its step in SI units."""
+    the wire's resolution table (:class:`hil.analysis.sim.Quantisation`), its step in SI units."""
 
     description: str
     candidates: tuple[tuple[str, ...], ...] = ()
@@ -691,7 +688,7 @@ SAVING = "saving_vs_ofdc_pct"
 
 
 def run_metrics(result: SimResult) -> dict[str, Any]:
-    """The row's metrics of one run; the keys shared with :func:`hil.report.controller_metrics`
+    """The row's metrics of one run; the keys shared with :func:`hil.analysis.report.controller_metrics`
     use the same expressions (bit-identical), without its slow sized-pump part."""
     s = result.series
     mask = result.window_mask()
@@ -1504,7 +1501,7 @@ def write_plots(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from hil.plots import COLORS
+    from hil.analysis.plots import COLORS
 
     paths = []
     upper = [n.upper() for n in names]
@@ -1791,9 +1788,9 @@ def study_from_args(args: argparse.Namespace) -> tuple[Study, list[str], int]:
         vary = dict(DEFAULT_STUDY)
     quant = None
     if args.wire_quantisation:
-        from hil.wire import WireModel
+        from hil.analysis.resolution import ProfileResolution
 
-        quant = WireModel(args.wire_quantisation).quantisation()
+        quant = ProfileResolution(args.wire_quantisation).quantisation()
     seed = args.seed if args.seed is not None else file.get("seed", 0)
     variants = (
         args.variants if args.variants is not None else file.get("variants", DEFAULT_VARIANTS)

@@ -1,7 +1,7 @@
 """Root of the project's exception tree.
 
 It lives in the lowest layer (physics) so that every room can raise and catch the same types
-without importing I/O code. ``hil.errors`` adds the wire and bus errors below ``HilError``.
+without importing I/O code. ``hil.core.errors`` adds the wire and bus errors below ``HilError``.
 """
 
 

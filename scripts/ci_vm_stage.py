@@ -26,10 +26,10 @@ are reported with their reason (timeout, no qemu, no kernel). Python 3.11 standa
 from __future__ import annotations
 
 import argparse
-import os
 import csv
 import json
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -434,7 +434,10 @@ def main() -> int:
     # longer than the whole stage. The guest exports the same NUMBA_CPU_NAME.
     say("host: compiling the kernels for a generic CPU (numba cache shared with the VM)")
     rc, _, _ = run_logged(
-        [str(PYTHON), "-m", "hil.warmup"], OUT / "warmup.log", 600, {"NUMBA_CPU_NAME": "generic"}
+        [str(PYTHON), "-m", "hil.cli.warmup"],
+        OUT / "warmup.log",
+        600,
+        {"NUMBA_CPU_NAME": "generic"},
     )
     if rc != 0:
         say(f"ERROR: compiling the kernels failed (exit {rc}; log in {OUT_REL}/warmup.log)")

@@ -58,10 +58,20 @@ PACKAGES = ["qemu-system-x86", "busybox-static", "cpio", "can-utils", "iproute2"
 KERNEL_META_PACKAGE = "linux-image-amd64"
 APT_LISTS = Path("/var/lib/apt/lists")
 # Modules to load; their dependencies are read from each module's modinfo.
-MODULES = ["virtio_pci", "virtio_console", "9pnet_virtio", "9p", "overlay",
-           "can_raw", "can_bcm", "vcan"]
-KERNEL_ARGS = ("console=ttyS0 quiet panic=-1 mitigations=off cryptomgr.notests "
-               "tsc=reliable no_timer_check pci=noacpi")
+MODULES = [
+    "virtio_pci",
+    "virtio_console",
+    "9pnet_virtio",
+    "9p",
+    "overlay",
+    "can_raw",
+    "can_bcm",
+    "vcan",
+]
+KERNEL_ARGS = (
+    "console=ttyS0 quiet panic=-1 mitigations=off cryptomgr.notests "
+    "tsc=reliable no_timer_check pci=noacpi"
+)
 VM_CPUS, VM_MEMORY_MB = 2, 2048
 DEFAULT_TIMEOUT = 900.0
 EXIT_TIMEOUT, EXIT_SETUP = 124, 125
@@ -125,8 +135,9 @@ def log(message: str) -> None:
 def sh(argv: list[str], cwd: Path | None = None) -> str:
     """Run a command and return its stdout; raise SetupError on failure."""
     try:
-        done = subprocess.run(argv, cwd=cwd, capture_output=True, text=True,
-                              timeout=COMMAND_TIMEOUT, check=False)
+        done = subprocess.run(
+            argv, cwd=cwd, capture_output=True, text=True, timeout=COMMAND_TIMEOUT, check=False
+        )
     except (OSError, subprocess.TimeoutExpired) as exc:
         raise SetupError(f"`{shlex.join(argv)}` failed: {exc}") from exc
     if done.returncode != 0:
@@ -143,18 +154,24 @@ def cache_root() -> Path:
 def ensure_packages() -> None:
     """Install the Debian packages that are not installed yet."""
     try:
-        query = subprocess.run(["dpkg-query", "-W", "-f=${Package} ${db:Status-Status}\n",
-                                *PACKAGES], capture_output=True, text=True, check=False)
+        query = subprocess.run(
+            ["dpkg-query", "-W", "-f=${Package} ${db:Status-Status}\n", *PACKAGES],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
     except OSError as exc:
         raise SetupError(f"dpkg-query failed ({exc}): a Debian host is needed") from exc
-    installed = {line.split()[0] for line in query.stdout.splitlines()
-                 if line.endswith(" installed")}
+    installed = {
+        line.split()[0] for line in query.stdout.splitlines() if line.endswith(" installed")
+    }
     missing = [p for p in PACKAGES if p not in installed]
     if not missing:
         return
     if os.geteuid() != 0:
-        raise SetupError(f"missing packages {' '.join(missing)}; run as root "
-                         "or apt-get install them")
+        raise SetupError(
+            f"missing packages {' '.join(missing)}; run as root or apt-get install them"
+        )
     log(f"installing {' '.join(missing)}")
     install = ["apt-get", "install", "-y", "-q", "--no-install-recommends", *missing]
     try:
@@ -214,8 +231,14 @@ def resolve_modules(moddir: Path) -> list[tuple[str, bytes]]:
     """
     index = {p.name.split(".ko")[0].replace("-", "_"): p for p in moddir.rglob("*.ko*")}
     builtin_file = moddir / "modules.builtin"
-    builtin = {Path(line).name.split(".ko")[0].replace("-", "_")
-               for line in builtin_file.read_text().split()} if builtin_file.exists() else set()
+    builtin = (
+        {
+            Path(line).name.split(".ko")[0].replace("-", "_")
+            for line in builtin_file.read_text().split()
+        }
+        if builtin_file.exists()
+        else set()
+    )
     order: list[tuple[str, bytes]] = []
     seen: set[str] = set()
 
@@ -244,9 +267,11 @@ def extract_vmlinux(bzimage: bytes) -> bytes | None:
 
     Like the kernel's scripts/extract-vmlinux: try each compression magic.
     """
-    formats = ((b"\xfd7zXZ\x00", lzma.LZMADecompressor),
-               (b"\x1f\x8b\x08", lambda: zlib.decompressobj(16 + zlib.MAX_WBITS)),
-               (b"BZh", bz2.BZ2Decompressor))
+    formats = (
+        (b"\xfd7zXZ\x00", lzma.LZMADecompressor),
+        (b"\x1f\x8b\x08", lambda: zlib.decompressobj(16 + zlib.MAX_WBITS)),
+        (b"BZh", bz2.BZ2Decompressor),
+    )
     for magic, make in formats:
         pos = bzimage.find(magic)
         while pos != -1:
@@ -273,9 +298,13 @@ def build_initramfs(modules: list[tuple[str, bytes]], dest: Path, work: Path) ->
     (root / "init").write_text(INIT)
     (root / "init").chmod(0o755)
     files = sorted(str(p.relative_to(root)) for p in root.rglob("*"))
-    archive = subprocess.run(["cpio", "-o", "-H", "newc", "-R", "0:0", "--quiet"],
-                             input="\n".join(files).encode(), cwd=root,
-                             capture_output=True, check=False)
+    archive = subprocess.run(
+        ["cpio", "-o", "-H", "newc", "-R", "0:0", "--quiet"],
+        input="\n".join(files).encode(),
+        cwd=root,
+        capture_output=True,
+        check=False,
+    )
     if archive.returncode != 0:
         raise SetupError(f"cpio failed: {archive.stderr.decode().strip()}")
     dest.write_bytes(archive.stdout)
@@ -316,8 +345,11 @@ def prepare() -> Path:
     try:
         package = kernel_package(cache)
     except SetupError as exc:
-        cached = [d.parent.name for d in cache.glob("linux-image-*/meta.json")
-                  if fingerprint in d.read_text()]
+        cached = [
+            d.parent.name
+            for d in cache.glob("linux-image-*/meta.json")
+            if fingerprint in d.read_text()
+        ]
         if not cached:
             raise SetupError(f"{exc} (is the Debian archive reachable?)") from exc
         package = cached[0]
@@ -330,8 +362,10 @@ def prepare() -> Path:
         except (OSError, ValueError):
             meta = {}
         if meta.get("fingerprint") == fingerprint:
-            log(f"cache hit: {package} ({meta['deb']}) in {assets} "
-                f"[{time.monotonic() - started:.1f}s]")
+            log(
+                f"cache hit: {package} ({meta['deb']}) in {assets} "
+                f"[{time.monotonic() - started:.1f}s]"
+            )
             return assets
         log(f"preparing {package} in {assets}")
         shutil.rmtree(assets, ignore_errors=True)
@@ -358,10 +392,15 @@ def use_kvm(accel: str) -> bool:
 def guest_script(script: str, cwd: Path) -> str:
     """Return the shell script the guest runs: host environment, cd, then script."""
     skip = {"PWD", "OLDPWD", "SHLVL", "_"}
-    lines = [f"export {key}={shlex.quote(value)}" for key, value in os.environ.items()
-             if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key) and key not in skip]
-    lines += [f"cd -- {shlex.quote(str(cwd))} || exit {EXIT_SETUP}",
-              f"exec /bin/sh -c {shlex.quote(script)}"]
+    lines = [
+        f"export {key}={shlex.quote(value)}"
+        for key, value in os.environ.items()
+        if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key) and key not in skip
+    ]
+    lines += [
+        f"cd -- {shlex.quote(str(cwd))} || exit {EXIT_SETUP}",
+        f"exec /bin/sh -c {shlex.quote(script)}",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -401,28 +440,60 @@ def run_vm(command: list[str], cwd: Path, timeout: float, accel: str) -> int:
             opts = f"local,path={escaped},mount_tag={tag},security_model=none,multidevs=remap"
             return ["-virtfs", opts + (",readonly=on" if readonly else "")]
 
-        argv = [qemu, "-machine", "pc", "-nodefaults", "-no-user-config", "-no-reboot",
-                "-display", "none", "-vga", "none", "-smp", str(VM_CPUS),
-                "-m", str(VM_MEMORY_MB),
-                *(["-accel", "kvm", "-cpu", "host"] if kvm
-                  else ["-accel", "tcg,thread=multi", "-cpu", "max"]),
-                "-kernel", str(assets / "kernel"),
-                "-initrd", str(assets / "initramfs.cpio"), "-append", KERNEL_ARGS,
-                "-serial", f"file:{console}", "-device", "virtio-serial-pci",
-                "-chardev", f"file,id=out,path={output},append=on",
-                "-device", "virtserialport,chardev=out,name=out",
-                *share(ctl, "ctl"), *share(Path("/"), "hostroot", readonly=True),
-                *share(cwd, "work")]
-        log(f"booting ({'kvm' if kvm else 'tcg'}, timeout {timeout:g}s) in {cwd}: "
-            + textwrap.shorten(script, 100, placeholder=" ..."))
+        argv = [
+            qemu,
+            "-machine",
+            "pc",
+            "-nodefaults",
+            "-no-user-config",
+            "-no-reboot",
+            "-display",
+            "none",
+            "-vga",
+            "none",
+            "-smp",
+            str(VM_CPUS),
+            "-m",
+            str(VM_MEMORY_MB),
+            *(
+                ["-accel", "kvm", "-cpu", "host"]
+                if kvm
+                else ["-accel", "tcg,thread=multi", "-cpu", "max"]
+            ),
+            "-kernel",
+            str(assets / "kernel"),
+            "-initrd",
+            str(assets / "initramfs.cpio"),
+            "-append",
+            KERNEL_ARGS,
+            "-serial",
+            f"file:{console}",
+            "-device",
+            "virtio-serial-pci",
+            "-chardev",
+            f"file,id=out,path={output},append=on",
+            "-device",
+            "virtserialport,chardev=out,name=out",
+            *share(ctl, "ctl"),
+            *share(Path("/"), "hostroot", readonly=True),
+            *share(cwd, "work"),
+        ]
+        log(
+            f"booting ({'kvm' if kvm else 'tcg'}, timeout {timeout:g}s) in {cwd}: "
+            + textwrap.shorten(script, 100, placeholder=" ...")
+        )
         output.touch()
         timed_out, started = False, time.monotonic()
         with open(qemu_log, "wb") as qlog, open(output, "rb") as reader:
             # timeout(1) keeps the limit even if this script dies; the VM gets
             # its own process group so that killing it takes both.
-            proc = subprocess.Popen(["timeout", "-s", "KILL", f"{timeout + 5:.0f}", *argv],
-                                    stdin=subprocess.DEVNULL, stdout=qlog,
-                                    stderr=subprocess.STDOUT, start_new_session=True)
+            proc = subprocess.Popen(
+                ["timeout", "-s", "KILL", f"{timeout + 5:.0f}", *argv],
+                stdin=subprocess.DEVNULL,
+                stdout=qlog,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
             try:
                 while proc.poll() is None:
                     if time.monotonic() - started > timeout:
@@ -439,18 +510,23 @@ def run_vm(command: list[str], cwd: Path, timeout: float, accel: str) -> int:
                 pass
         elapsed = time.monotonic() - started
         if timed_out:
-            log(f"TIMEOUT: the VM did not finish within {timeout:g}s and was killed "
-                "(raise --timeout)")
+            log(
+                f"TIMEOUT: the VM did not finish within {timeout:g}s and was killed "
+                "(raise --timeout)"
+            )
             return EXIT_TIMEOUT
         if (ctl / "error").exists():
             raise SetupError(f"in the VM: {(ctl / 'error').read_text().strip()}")
         rc_file = ctl / "rc"
         if not rc_file.exists():
-            tail = (console.read_text(errors="replace").splitlines()[-15:]
-                    + qemu_log.read_text(errors="replace").splitlines()[-5:])
-            raise SetupError(f"VM ended after {elapsed:.1f}s without an exit status "
-                             f"(qemu exit {proc.returncode}); last lines:\n"
-                             + "\n".join(tail))
+            tail = (
+                console.read_text(errors="replace").splitlines()[-15:]
+                + qemu_log.read_text(errors="replace").splitlines()[-5:]
+            )
+            raise SetupError(
+                f"VM ended after {elapsed:.1f}s without an exit status "
+                f"(qemu exit {proc.returncode}); last lines:\n" + "\n".join(tail)
+            )
         rc = int(rc_file.read_text().strip() or EXIT_SETUP)
         log(f"VM done in {elapsed:.1f}s, command exit status {rc}")
         return rc
@@ -458,32 +534,46 @@ def run_vm(command: list[str], cwd: Path, timeout: float, accel: str) -> int:
 
 def main() -> int:
     """Parse the command line and dispatch."""
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="action", required=True)
     sub.add_parser("prepare", help="install packages, fetch the kernel, build the initramfs")
     vm_options = argparse.ArgumentParser(add_help=False)
-    vm_options.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
-                            help=f"hard limit for the whole VM in seconds "
-                                 f"(default {DEFAULT_TIMEOUT:g}); exit {EXIT_TIMEOUT}")
-    vm_options.add_argument("--cwd", type=Path, default=Path.cwd(),
-                            help="directory shared read-write and used as the "
-                                 "command's cwd (default: current directory)")
-    vm_options.add_argument("--accel", choices=["auto", "kvm", "tcg"], default="auto",
-                            help="auto: KVM only with kvm_intel/kvm_amd, else TCG")
-    run = sub.add_parser("run", parents=[vm_options], help="run CMD in the VM",
-                         usage="%(prog)s [options] -- CMD...")
+    vm_options.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT,
+        help=f"hard limit for the whole VM in seconds "
+        f"(default {DEFAULT_TIMEOUT:g}); exit {EXIT_TIMEOUT}",
+    )
+    vm_options.add_argument(
+        "--cwd",
+        type=Path,
+        default=Path.cwd(),
+        help="directory shared read-write and used as the "
+        "command's cwd (default: current directory)",
+    )
+    vm_options.add_argument(
+        "--accel",
+        choices=["auto", "kvm", "tcg"],
+        default="auto",
+        help="auto: KVM only with kvm_intel/kvm_amd, else TCG",
+    )
+    run = sub.add_parser(
+        "run", parents=[vm_options], help="run CMD in the VM", usage="%(prog)s [options] -- CMD..."
+    )
     run.add_argument("command", nargs="+", metavar="CMD")
-    sub.add_parser("check", parents=[vm_options],
-                   help="boot and show vcan0 and the kernel release")
+    sub.add_parser("check", parents=[vm_options], help="boot and show vcan0 and the kernel release")
     args = parser.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so that qemu is killed
     try:
         if args.action == "prepare":
             prepare()
             return 0
-        command = args.command if args.action == "run" else [
-            "ip -details link show vcan0 && uname -r"]
+        command = (
+            args.command if args.action == "run" else ["ip -details link show vcan0 && uname -r"]
+        )
         cwd = args.cwd.resolve()
         if not cwd.is_dir() or cwd == Path("/"):
             raise SetupError(f"--cwd {cwd} must be an existing directory other than /")

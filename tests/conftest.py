@@ -2,7 +2,7 @@
 
 import pytest
 
-from hil.bus import socketcan_available
+from hil.bus.config import socketcan_available
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

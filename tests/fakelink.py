@@ -12,9 +12,11 @@ from collections.abc import Callable
 
 from controller import ControllerConfig, make_controller
 from controller.trajectory import Sine
-from hil.clock import FakeClock
-from hil.codec import Codec, Frame, load_profile
-from hil.controller_node import ControllerNode
+from hil.core.clock import FakeClock
+from hil.nodes.controller import ControllerNode
+from hil.wire.codec import Codec
+from hil.wire.profile import load_profile
+from hil.wire.types import Frame
 
 
 class FakeLink:

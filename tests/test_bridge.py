@@ -8,15 +8,18 @@ import pytest
 
 from controller import ControllerConfig, make_controller
 from controller.trajectory import Sine
-from hil.bus import id_filters
-from hil.codec import Codec, Frame, load_profile
-from hil.controller_node import ControllerNode
-from hil.e2e import e2e_p01_crc
-from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
-from hil.plant_node import PlantEmulator
-from hil.run import run_inprocess
-from hil.sim import Scenario, simulate
-from hil.wire import WireModel
+from hil.analysis.resolution import ProfileResolution
+from hil.analysis.sim import simulate
+from hil.bus.config import id_filters
+from hil.core.scenario import Scenario
+from hil.nodes.controller import ControllerNode
+from hil.nodes.plant import PlantEmulator
+from hil.orchestration.inprocess import run_inprocess
+from hil.wire.codec import Codec
+from hil.wire.e2e import e2e_p01_crc
+from hil.wire.frames import PositionSample, ValveCommand, encode_command, encode_position
+from hil.wire.profile import load_profile
+from hil.wire.types import Frame
 
 SHORT = Scenario(duration_s=0.5)
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,11 +29,11 @@ ROOT = Path(__file__).resolve().parent.parent
     ("name", "profile"),
     [("ofdc", "default"), ("ofdesc", "default"), ("ofdesc", "canopen"), ("pid", "canopen")],
 )
-def test_lockstep_on_virtual_bus_equals_offline_with_wire_quantisation(
+def test_lockstep_on_virtual_bus_equals_offline_with_profile_quantisation(
     name: str, profile: str
 ) -> None:
     result, emu, node = run_inprocess(name, SHORT, profile=profile)
-    wire = WireModel(profile)
+    wire = ProfileResolution(profile)
     offline = simulate(name, SHORT, measure=wire.measure, actuate=wire.actuate)
     for col in ("y_m", "u1_v", "u2_v", "p1_pa", "p2_pa", "yd_m", "x2_hat_mps"):
         np.testing.assert_array_equal(result.series[col], offline.series[col], err_msg=col)
@@ -46,9 +49,9 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_canopen_quantisation_is_coarser_than_default() -> None:
     """1 um sensor and 16384-step setpoints: the wire is visible in the command."""
     y = 0.01234567
-    assert WireModel("default").measure(y) == pytest.approx(y, abs=0.5e-7)
-    assert abs(WireModel("canopen").measure(y) - y) > 1e-7
-    assert WireModel("canopen").measure(y) == pytest.approx(y, abs=0.5e-6)
+    assert ProfileResolution("default").measure(y) == pytest.approx(y, abs=0.5e-7)
+    assert abs(ProfileResolution("canopen").measure(y) - y) > 1e-7
+    assert ProfileResolution("canopen").measure(y) == pytest.approx(y, abs=0.5e-6)
 
 
 def _emulator() -> tuple[PlantEmulator, Codec]:
@@ -102,7 +105,7 @@ def test_sensor_frame_carries_the_true_position_at_dbc_resolution() -> None:
 def test_controller_node_answers_each_sample_once_and_repeats_on_resend() -> None:
     from controller import ControllerConfig, make_controller
     from controller.trajectory import Sine
-    from hil.controller_node import ControllerNode
+    from hil.nodes.controller import ControllerNode
 
     sensor = Codec(load_profile("default"))
     ctrl = make_controller("ofdc", ControllerConfig(), Sine(), 1e-3)
@@ -157,7 +160,7 @@ def test_29_bit_identifiers_pass_the_receive_filters(tmp_path: Path) -> None:
     sc = Scenario(duration_s=0.05)
     result, emu, node = run_inprocess("ofdc", sc, profile=str(profile), mode="lockstep")
     assert node.answered == sc.samples and emu.result()["missed_samples"] == 0
-    ref = simulate("ofdc", sc, quantisation=WireModel(str(profile)).quantisation())
+    ref = simulate("ofdc", sc, quantisation=ProfileResolution(str(profile)).quantisation())
     assert np.array_equal(result.series["u1_v"], ref.series["u1_v"])
 
 

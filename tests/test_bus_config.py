@@ -5,9 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from hil import bus as busmod
-from hil.bus import open_bus, parse_bus_kwargs, resolve_bus_config
-from hil.errors import BusError, ParameterError
+from hil.bus import config as busmod
+from hil.bus.config import open_bus, parse_bus_kwargs, resolve_bus_config
+from hil.core.errors import BusError, ParameterError
 
 
 @pytest.fixture(autouse=True)
@@ -54,7 +54,7 @@ def test_hil_local_config_round_trips_through_child_arguments(
     """run.py resolves once and gives ``as_args()`` to both children: same channel in both."""
     import argparse
 
-    from hil.bus import add_bus_options
+    from hil.bus.config import add_bus_options
 
     monkeypatch.setattr(busmod, "socketcan_available", lambda channel="vcan0": False)
     cfg = resolve_bus_config(bitrate=500000, udp_port=40123)

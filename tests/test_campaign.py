@@ -9,8 +9,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil import campaign
-from hil.campaign import (
+from hil.core.scenario import Scenario
+from hil.faults.spec import parse_faults, role_ids, senders_for
+from hil.orchestration import campaign
+from hil.orchestration.campaign import (
     SCENARIOS,
     SKIP,
     Reference,
@@ -22,10 +24,9 @@ from hil.campaign import (
     retransmitted_samples,
     scenario_spec,
 )
-from hil.codec import Codec, load_profile
-from hil.fault_spec import parse_faults, role_ids, senders_for
-from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
-from hil.sim import Scenario
+from hil.wire.codec import Codec
+from hil.wire.frames import PositionSample, ValveCommand, encode_command, encode_position
+from hil.wire.profile import load_profile
 
 BY_NAME = {s.name: s for s in SCENARIOS}
 

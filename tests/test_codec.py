@@ -15,11 +15,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil import codec as codec_module
-from hil.codec import Codec, Frame, Profile, load_profile, sample_delta
-from hil.e2e import COUNTER_MODULUS, crc8_j1850, e2e_p01_crc
-from hil.errors import DecodeError, EncodeError, ProfileError
-from hil.frames import (
+from hil.core.errors import DecodeError, EncodeError, ProfileError
+from hil.wire import codec as codec_module
+from hil.wire.codec import Codec
+from hil.wire.e2e import COUNTER_MODULUS, crc8_j1850, e2e_p01_crc
+from hil.wire.frames import (
     GroupAssembler,
     Mode,
     PositionSample,
@@ -28,6 +28,8 @@ from hil.frames import (
     encode_command,
     encode_position,
 )
+from hil.wire.profile import Profile, load_profile
+from hil.wire.types import Frame, sample_delta
 
 DBC_DIR = Path(__file__).resolve().parent.parent / "dbc"
 
@@ -735,12 +737,13 @@ def test_warm_up_compiles_once_and_nothing_compiles_in_the_loop() -> None:
 JIT_PROBE = r"""
 import json, math, sys
 import numba
-from hil import codec as hc
-from hil.errors import DecodeError, EncodeError
+from hil.wire import codec as hc
+from hil.wire.profile import load_profile
+from hil.core.errors import DecodeError, EncodeError
 
 out = {"jit": isinstance(hc._encode_kernel, numba.core.registry.CPUDispatcher), "cases": []}
 for spec in sys.argv[1:]:
-    c = hc.Codec(hc.load_profile(spec))
+    c = hc.Codec(load_profile(spec))
     rows = []
     for m in c.profile.messages:
         for k in range(6):

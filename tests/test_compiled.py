@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from controller import CONTROLLER_NAMES
-from hil.report import controller_metrics
-from hil.sim import Scenario, simulate
+from hil.analysis.report import controller_metrics
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
 from plant_emulator.errors import InvalidInput
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,7 +39,8 @@ BEFORE_COMPILING = {
 
 _CHILD = """
 import sys, numpy as np
-from hil.sim import Scenario, simulate
+from hil.core.scenario import Scenario
+from hil.analysis.sim import simulate
 out = {}
 for name in sys.argv[2].split(","):
     r = simulate(name, Scenario(duration_s=1.0))

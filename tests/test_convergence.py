@@ -5,8 +5,9 @@ import dataclasses
 
 import pytest
 
-from hil.report import controller_metrics
-from hil.sim import Scenario, simulate
+from hil.analysis.report import controller_metrics
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
 from plant_emulator import IntegratorSettings, PlantParams
 
 pytestmark = pytest.mark.slow

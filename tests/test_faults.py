@@ -6,9 +6,9 @@ import uuid
 import can
 import pytest
 
-from hil.fault_spec import parse_faults, rules_to_spec
-from hil.faults import FaultInjectionBus
-from hil.plant_faults import PlantFaults
+from hil.faults.bus import FaultInjectionBus
+from hil.faults.plant import PlantFaults
+from hil.faults.spec import parse_faults, rules_to_spec
 from plant_emulator.errors import ParameterError
 
 
@@ -163,8 +163,9 @@ def test_plant_faults() -> None:
 
 
 def test_bus_rules_go_to_the_node_that_sends_the_id_in_the_profile() -> None:
-    from hil.codec import Codec, load_profile
-    from hil.fault_spec import DEFAULT_SENDERS, senders_for
+    from hil.faults.spec import DEFAULT_SENDERS, senders_for
+    from hil.wire.codec import Codec
+    from hil.wire.profile import load_profile
 
     default = senders_for(Codec(load_profile("default")))
     assert default[0x100] == "plant" and default[0x300] == "plant"  # position, telemetry
@@ -182,8 +183,9 @@ def test_bus_rules_go_to_the_node_that_sends_the_id_in_the_profile() -> None:
 
 
 def test_roles_expand_to_one_rule_per_id_of_the_profile() -> None:
-    from hil.codec import Codec, load_profile
-    from hil.fault_spec import expand_roles, role_ids
+    from hil.faults.spec import expand_roles, role_ids
+    from hil.wire.codec import Codec
+    from hil.wire.profile import load_profile
 
     spec = "drop:id={command},p=0.01,t1=2;sensor_freeze:t1=1,t2=2 # frozen\n"
     canopen = role_ids(Codec(load_profile("canopen")))

@@ -31,9 +31,9 @@ from typing import Any
 import can
 import pytest
 
-from hil import localbus
-from hil.bus import UDP_GROUP, free_udp_port
-from hil.localbus import HEADER, LocalBus
+from hil.bus import localbus
+from hil.bus.config import UDP_GROUP, free_udp_port
+from hil.bus.localbus import HEADER, LocalBus
 
 RX_TIMEOUT_S = 2.0  # a frame that is coming arrives well within this (host stalls are < 20 ms)
 QUIET_S = 0.05  # how long "nothing more arrives" is checked for
@@ -579,8 +579,8 @@ def test_hil_local_frames_both_ways_with_another_process(channel: str) -> None:
 
 
 def test_floor_ping_pong_over_hil_local(channel: str) -> None:
-    from hil.bus import BusConfig
-    from hil.floor import measure_floor
+    from hil.bus.config import BusConfig
+    from hil.rt.floor import measure_floor
 
     res = measure_floor(
         BusConfig("hil_local", channel), rate_hz=1000.0, duration_s=0.3, warmup_s=0.05
@@ -600,8 +600,8 @@ def test_floor_ping_pong_over_hil_local(channel: str) -> None:
 
 
 def test_floor_without_an_echo_is_a_clear_error_not_a_hang(channel: str) -> None:
-    from hil.errors import PeerTimeout
-    from hil.floor import PING_ID, PONG_ID, CanTransport, run_sender
+    from hil.core.errors import PeerTimeout
+    from hil.rt.floor import PING_ID, PONG_ID, CanTransport, run_sender
 
     t = CanTransport(LocalBus(channel), "blocking", PING_ID, PONG_ID)
     try:
@@ -614,9 +614,9 @@ def test_floor_without_an_echo_is_a_clear_error_not_a_hang(channel: str) -> None
 
 
 def test_floor_with_an_unusable_bus_fails_clearly_and_leaves_no_process() -> None:
-    from hil.bus import BusConfig
-    from hil.errors import BusError
-    from hil.floor import measure_floor
+    from hil.bus.config import BusConfig
+    from hil.core.errors import BusError
+    from hil.rt.floor import measure_floor
 
     with pytest.raises(BusError, match="floor echo process: exited"):
         measure_floor(BusConfig("warp-drive", "x"), duration_s=0.1)

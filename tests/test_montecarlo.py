@@ -16,9 +16,10 @@ import pytest
 
 from controller.controllers import ControllerConfig
 from hil import montecarlo as mc
+from hil.analysis.report import controller_metrics, saving_pct
+from hil.analysis.sim import Quantisation, simulate
 from hil.cli import build_parser, main
-from hil.report import controller_metrics, saving_pct
-from hil.sim import Quantisation, Scenario, simulate
+from hil.core.scenario import Scenario
 from plant_emulator.errors import ParameterError
 from plant_emulator.params import PlantParams, RigParams
 

@@ -9,7 +9,8 @@ import pytest
 
 from controller.linalg import expm
 from controller.observer import ExtendedStateObserver, ObserverParams, linear_part, spectral_radii
-from hil.sim import Scenario, simulate
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
 from plant_emulator import PlantParams
 
 MODEL = PlantParams()

@@ -3,8 +3,9 @@
 import pytest
 
 from controller import CONTROLLER_NAMES
-from hil.report import build_summary
-from hil.sim import Scenario, simulate
+from hil.analysis.report import build_summary
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
 from plant_emulator.params import BAR, LPM
 
 pytestmark = pytest.mark.slow

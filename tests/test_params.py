@@ -14,7 +14,7 @@ from controller import (
     parse_trajectory,
 )
 from controller.controllers import ControllerConfig
-from hil.sim import Scenario
+from hil.core.scenario import Scenario
 from plant_emulator import DisturbanceParams, IntegratorSettings, ParameterError, PlantParams
 
 

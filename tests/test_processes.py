@@ -14,8 +14,9 @@ import cantools
 import numpy as np
 import pytest
 
-from hil.sim import Scenario, simulate
-from hil.wire import WireModel
+from hil.analysis.resolution import ProfileResolution
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 HIL = [sys.executable, "-m", "hil"]
@@ -67,11 +68,11 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_lockstep_over_udp_multicast_matches_offline(lockstep_run: Path) -> None:
     summary = json.loads((lockstep_run / "summary.json").read_text())
-    wire = WireModel("default")
+    wire = ProfileResolution("default")
     sc = Scenario(duration_s=1.5)
     for name in ("OFDC", "OFDESC"):
         off = simulate(name.lower(), sc, measure=wire.measure, actuate=wire.actuate)
-        from hil.report import controller_metrics
+        from hil.analysis.report import controller_metrics
 
         ref = controller_metrics(off)
         got = summary["controllers"][name]
@@ -294,7 +295,7 @@ def test_lockstep_with_the_realistic_rig_equals_offline(tmp_path: Path) -> None:
             "--out",
             str(out),
             "--no-plots",
-        ],  # fmt: skip
+        ],
         capture_output=True,
         text=True,
         timeout=300,
@@ -303,14 +304,14 @@ def test_lockstep_with_the_realistic_rig_equals_offline(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads((out / "summary.json").read_text())
     assert got["settings"]["rig"] == "realistic" and got["settings"]["command_delay_samples"] == 1
+    from hil.analysis.report import controller_metrics
     from hil.cli import build_parser
-    from hil.report import controller_metrics
-    from hil.scenario_args import scenario_from_args
+    from hil.cli.scenario import scenario_from_args
 
     args = build_parser().parse_args(["sim", "--rig", "realistic", "--duration-s", "1.0"])
     sc, cfg = scenario_from_args(args)
     ref = controller_metrics(
-        simulate("ofdesc", sc, cfg, quantisation=WireModel("default").quantisation())
+        simulate("ofdesc", sc, cfg, quantisation=ProfileResolution("default").quantisation())
     )
     c = got["controllers"]["OFDESC"]
     assert c["max_abs_error_mm"] == pytest.approx(ref["max_abs_error_mm"], rel=0.01)

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 
 from controller import ControllerConfig
-from hil.codec import Codec, load_profile
-from hil.frames import Mode, ValveCommand, encode_command
-from hil.plant_node import PlantEmulator
-from hil.sim import Scenario, simulate
+from hil.analysis.sim import simulate
+from hil.core.scenario import Scenario
+from hil.nodes.plant import PlantEmulator
+from hil.wire.codec import Codec
+from hil.wire.frames import Mode, ValveCommand, encode_command
+from hil.wire.profile import load_profile
 from plant_emulator import PHYSICAL, IntegratorSettings, PlantParams, advance
 from plant_emulator.kernels import sample_gauss, sensor_reading
 from plant_emulator.params import BAR, NO_DISTURBANCE, RigParams

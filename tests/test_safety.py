@@ -10,11 +10,15 @@ from hypothesis import strategies as st
 
 from controller import ControllerConfig, make_controller
 from controller.trajectory import PointToPoint, Sine
-from hil.codec import Codec, Frame, load_profile
-from hil.controller_node import ControllerNode, ControllerSafety
-from hil.e2e import E2EStatus, e2e_p01_crc
-from hil.errors import BusError, DecodeError, EncodeError, ParameterError
-from hil.frames import (
+from hil.bus.port import BusPort
+from hil.core.errors import BusError, DecodeError, EncodeError, ParameterError
+from hil.core.scenario import Scenario
+from hil.nodes.controller import ControllerNode, ControllerSafety
+from hil.nodes.plant import PlantEmulator, ValveSafety
+from hil.nodes.supervision import StreamSupervisor, TrustPolicy
+from hil.wire.codec import Codec
+from hil.wire.e2e import E2EStatus, e2e_p01_crc
+from hil.wire.frames import (
     Mode,
     PositionSample,
     ValveCommand,
@@ -22,10 +26,8 @@ from hil.frames import (
     encode_command,
     encode_position,
 )
-from hil.io import BusPort
-from hil.plant_node import PlantEmulator, ValveSafety
-from hil.sim import Scenario
-from hil.supervision import StreamSupervisor, TrustPolicy
+from hil.wire.profile import load_profile
+from hil.wire.types import Frame
 
 KNOWN_IDS = [0x100, 0x110, 0x300, 0x301, 0x302, 0x303, 0x400, 0x401]
 
@@ -254,7 +256,7 @@ def _pos(tx: Codec, k: int, y: float) -> Frame:
 
 
 def _decode_cmd(frames: list[Frame]) -> ValveCommand:
-    from hil.frames import command_from_fields
+    from hil.wire.frames import command_from_fields
 
     part = codec().decode(*frames[0])
     return command_from_fields(part.sample, part.fields)

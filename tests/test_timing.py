@@ -5,12 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from hil.clock import FakeClock, Schedule
-from hil.codec import Codec, Frame, load_profile
-from hil.io import BusPort
-from hil.plant_node import PlantEmulator, PlantRunSettings, run_plant
-from hil.sim import Scenario
-from hil.timing import timing_section
+from hil.analysis.timing import timing_section
+from hil.bus.port import BusPort
+from hil.core.clock import FakeClock, Schedule
+from hil.core.scenario import Scenario
+from hil.nodes.plant import PlantEmulator, PlantRunSettings, run_plant
+from hil.wire.codec import Codec
+from hil.wire.profile import load_profile
+from hil.wire.types import Frame
 from tests.fakelink import FakeLink
 
 PERIOD = 1_000_000  # 1 ms in ns
@@ -152,14 +154,14 @@ class _FakeBus:
         pass
 
 
-def test_wire_time_model_adds_transmission_and_arbitration_wait() -> None:
-    from hil.canbits import frame_bits
+def test_bus_timing_model_adds_transmission_and_arbitration_wait() -> None:
+    from hil.wire.canbits import frame_bits
 
     clock = FakeClock(t_ns=0)
     bus = _FakeBus(clock)
     port = BusPort(
         bus,
-        wire_bitrate=1_000_000,
+        modelled_bitrate=1_000_000,
         now_ns=clock.now_ns,  # type: ignore[arg-type]
         wait_until_ns=clock.sleep_until_ns,
     )
@@ -174,17 +176,17 @@ def test_wire_time_model_adds_transmission_and_arbitration_wait() -> None:
     assert (got_a, got_b) == (a, b)
     assert t_a == 100_000 + bits_a * 1000  # 1 bit = 1 us at 1 Mbit/s
     assert t_b == t_a + bits_b * 1000  # waited behind a, then its own transmission
-    assert port.wire_wait_ns == (t_a - 100_000) + (t_b - 150_000)
+    assert port.bus_timing_wait_ns == (t_a - 100_000) + (t_b - 150_000)
 
 
-def test_wire_time_counts_own_frames_on_the_wire() -> None:
-    from hil.canbits import frame_bits
+def test_bus_timing_counts_own_frames_on_the_wire() -> None:
+    from hil.wire.canbits import frame_bits
 
     clock = FakeClock(t_ns=0)
     bus = _FakeBus(clock)
     port = BusPort(
         bus,
-        wire_bitrate=500_000,
+        modelled_bitrate=500_000,
         now_ns=clock.now_ns,  # type: ignore[arg-type]
         wait_until_ns=clock.sleep_until_ns,
     )
@@ -281,7 +283,7 @@ def test_statistics_mask_samples_without_an_answer_and_report_min() -> None:
 
 
 def test_host_warning_only_when_the_rate_was_not_held() -> None:
-    from hil.run import host_warning
+    from hil.analysis.timing import host_warning
 
     ok = {"samples": 10_000, "missed_samples": 50, "rate_hz": 1000.0, "round_trip_us": {},
           "slips": {"count": 3, "total_ms": 20.0, "max_ms": 9.0}}  # fmt: skip

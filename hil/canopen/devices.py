@@ -41,8 +41,8 @@ from hil.canopen.nmt import (
 )
 from hil.canopen.od import Abort, DeviceDictionary, SdoEndpoint, Value, abort
 from hil.canopen.pdo import PdoEngine, check_write
-from hil.codec import Frame
-from hil.supervision import Counters
+from hil.nodes.supervision import Counters
+from hil.wire.types import Frame
 
 EMCY_RESET = 0x0000
 EMCY_HEARTBEAT = 0x8130

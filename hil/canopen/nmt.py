@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-from hil.codec import Frame
+from hil.wire.types import Frame
 
 NMT_COB_ID = 0x000
 HEARTBEAT_BASE = 0x700

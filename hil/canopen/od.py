@@ -25,7 +25,7 @@ import canopen
 from canopen import objectdictionary as cod
 from canopen.sdo import SdoAbortedError, SdoServer
 
-from hil.codec import Frame
+from hil.wire.types import Frame
 
 
 class Abort(IntEnum):

@@ -23,7 +23,7 @@ from canopen.sdo import SdoAbortedError
 
 from hil.canopen.od import Abort, DeviceDictionary, Value, abort
 from hil.canopen.profile import MapEntry
-from hil.codec import Frame
+from hil.wire.types import Frame
 
 PDO_NOT_VALID = 1 << 31
 EXTENDED_FRAME = 1 << 29

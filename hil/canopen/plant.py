@@ -42,19 +42,20 @@ from typing import Any
 import numpy as np
 
 from controller.controllers import ControllerConfig
-from hil.bus import add_bus_options, open_bus
+from hil.bus.config import add_bus_options, open_bus
+from hil.bus.port import BusPort
 from hil.canopen.cia406 import SensorGeometry
 from hil.canopen.cia408 import ValveState
 from hil.canopen.devices import Device, SensorDevice, ValveDevice
 from hil.canopen.nmt import NmtState
 from hil.canopen.profile import NetworkProfile, load_network_profile
-from hil.clock import NS, Clock, MonotonicClock
-from hil.codec import Frame
-from hil.errors import BusError, HilError
-from hil.io import BusPort
-from hil.sim import PlantRecorder, Scenario
-from hil.supervision import Counters
-from hil.warmup import warm_up
+from hil.core.clock import NS, Clock, MonotonicClock
+from hil.core.errors import BusError, HilError
+from hil.core.records import PlantRecorder
+from hil.core.scenario import Scenario
+from hil.nodes.plant import warm_up
+from hil.nodes.supervision import Counters
+from hil.wire.types import Frame
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import ParameterError
 from plant_emulator.hydraulics import params_array
@@ -93,9 +94,7 @@ class CylinderPlant:
         self._pp = params_array(self.params)
         self.k = 0
         self.capacity = scenario.samples
-        self.recorder = PlantRecorder(
-            self.capacity, self.model, self.params, config or ControllerConfig()
-        )
+        self.recorder = PlantRecorder(self.capacity, self.model, self.params)
         self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
 
     @property
@@ -432,7 +431,7 @@ def run_rig(
 
 
 def add_options(p: argparse.ArgumentParser) -> None:
-    from hil.scenario_args import add_scenario_options
+    from hil.cli.scenario import add_scenario_options
 
     p.add_argument("--profile", default="cia408", help="network profile: 'cia408' or a TOML path")
     p.add_argument(
@@ -487,8 +486,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = _Stop()
     try:
-        from hil.run import bus_config_from_args
-        from hil.scenario_args import scenario_from_args
+        from hil.bus.config import bus_config_from_args
+        from hil.cli.scenario import scenario_from_args
 
         profile = load_network_profile(args.profile)
         scenario, config = scenario_from_args(args)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.errors import ProfileError
+from hil.core.errors import ProfileError
 
 DBC_DIR = Path(__file__).resolve().parent.parent.parent / "dbc"
 BUILTIN = {"cia408": DBC_DIR / "cia408.toml"}

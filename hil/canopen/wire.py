@@ -1,9 +1,9 @@
-"""The master's 1 kHz data path on the project's compiled codec (:mod:`hil.codec`).
+"""The master's 1 kHz data path on the project's compiled codec (:mod:`hil.wire.codec`).
 
 The network profile's ``[messages.*]`` are a codec profile in the format of ``dbc/default.toml``
 over ``dbc/cia408_pdo.dbc``, except that stock CANopen PDOs carry no sample counter, which
-:func:`hil.codec.load_profile` requires of position and command messages. :func:`pdo_codec`
-builds the same :class:`hil.codec.Codec` from the same pieces without that one check.
+:func:`hil.wire.codec.load_profile` requires of position and command messages. :func:`pdo_codec`
+builds the same :class:`hil.wire.codec.Codec` from the same pieces without that one check.
 
 Adapter note (a hook for ``hil/codec.py``): it compiles the messages with the codec's own
 ``_compile_message``; a public ``load_profile(path, require_sample_counter=False)`` would make it
@@ -17,10 +17,11 @@ from typing import Any
 import cantools
 import numpy as np
 
+from hil.analysis.sim import Quantisation
 from hil.canopen.profile import MapEntry, NetworkProfile
-from hil.codec import Codec, Profile, _compile_message
-from hil.errors import ProfileError
-from hil.sim import Quantisation
+from hil.core.errors import ProfileError
+from hil.wire.codec import Codec
+from hil.wire.profile import Profile, _compile_message
 
 
 def pdo_codec(profile: NetworkProfile) -> Codec:

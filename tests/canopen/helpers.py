@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 
 import can
 
+from hil.bus.port import BusPort
 from hil.canopen.plant import CanopenRig, run_rig
 from hil.canopen.profile import NetworkProfile, load_network_profile
-from hil.clock import FakeClock
-from hil.io import BusPort
-from hil.sim import Scenario
+from hil.core.clock import FakeClock
+from hil.core.scenario import Scenario
 
 MS = 1_000_000
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import struct
 
-from hil.codec import Frame
+from hil.wire.types import Frame
 
 
 def download(node: int, index: int, sub: int, value: int, size: int) -> Frame:

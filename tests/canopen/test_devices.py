@@ -25,8 +25,8 @@ from hil.canopen.devices import (
 from hil.canopen.od import Abort
 from hil.canopen.plant import CanopenRig
 from hil.canopen.profile import load_network_profile
-from hil.codec import Frame
-from hil.sim import Scenario
+from hil.core.scenario import Scenario
+from hil.wire.types import Frame
 
 from .sdo_frames import download, response, upload
 

@@ -11,7 +11,7 @@ import pytest
 
 from hil.canopen.profile import MapEntry, Scaling, load_network_profile
 from hil.canopen.wire import layout_problems, message_problems, pdo_codec
-from hil.errors import ProfileError
+from hil.core.errors import ProfileError
 from plant_emulator.params import PlantParams
 
 DBC = Path(__file__).resolve().parents[2] / "dbc"

@@ -9,8 +9,9 @@ from typing import Any
 from .wire import INITIAL, OK, REPEATED, AliveRx, Codec
 
 
-def sender_rule_violations(frames: list[Any], codec: Codec, ids: set[int],
-                           *, repeats_allowed: bool = False) -> list[str]:
+def sender_rule_violations(
+    frames: list[Any], codec: Codec, ids: set[int], *, repeats_allowed: bool = False
+) -> list[str]:
     """What in the received frames of ``ids`` breaks sections 1.1 / 2 / 2.1 for a sender: DLC,
     CRC, alive counter 15, a value outside the DBC range, an alive counter that does not go up
     by one per transmission (a byte-identical repeat is allowed with ``repeats_allowed``)."""
@@ -41,8 +42,7 @@ def sender_rule_violations(frames: list[Any], codec: Codec, ids: set[int],
             if status == REPEATED and repeats_allowed and last_data.get(f.frame_id) == f.data:
                 pass
             elif status not in (INITIAL, OK):
-                bad.append(f"{tag}: alive counter {d.alive} after "
-                           f"{rx[f.frame_id].last}: {status}")
+                bad.append(f"{tag}: alive counter {d.alive} after {rx[f.frame_id].last}: {status}")
         last_data[f.frame_id] = f.data
     return bad
 

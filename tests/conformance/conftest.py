@@ -23,8 +23,10 @@ INTERFACE_PARAMS = [
         id="vcan0",
         marks=[
             pytest.mark.socketcan,
-            pytest.mark.skipif(_VCAN0_MISSING is not None,
-                               reason=f"SocketCAN vcan0 not usable here: {_VCAN0_MISSING}"),
+            pytest.mark.skipif(
+                _VCAN0_MISSING is not None,
+                reason=f"SocketCAN vcan0 not usable here: {_VCAN0_MISSING}",
+            ),
         ],
     ),
 ]
@@ -35,14 +37,16 @@ def interface(request: pytest.FixtureRequest) -> str:
     return request.param
 
 
-def _runs(interface: str, tmp_path_factory: pytest.TempPathFactory, name: str,
-          scns: list[sc.Scenario]) -> dict[str, sc.Run]:
+def _runs(
+    interface: str, tmp_path_factory: pytest.TempPathFactory, name: str, scns: list[sc.Scenario]
+) -> dict[str, sc.Run]:
     workdir = tmp_path_factory.mktemp(f"{name}-{interface}")
     # processes that wait for this side (controllers) start together on hil_local (channels of
     # their own); on vcan0 they would hear each other, so one after the other
     together = interface == "hil_local" and all(s.stem == "controller" for s in scns)
-    return sc.run_scenarios(scns, lambda n: new_bus_spec(interface, n), workdir,
-                            start_together=together)
+    return sc.run_scenarios(
+        scns, lambda n: new_bus_spec(interface, n), workdir, start_together=together
+    )
 
 
 @pytest.fixture(scope="session")
@@ -61,8 +65,9 @@ def canopen_plant(interface: str, tmp_path_factory: pytest.TempPathFactory) -> I
 
 
 @pytest.fixture(scope="session")
-def controllers(interface: str,
-                tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, sc.Run]]:
+def controllers(
+    interface: str, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[dict[str, sc.Run]]:
     yield _runs(interface, tmp_path_factory, "controllers", sc.CONTROLLERS)
 
 

@@ -88,8 +88,7 @@ class ControllerLink:
                 assert d.sample is not None
                 k = self.unwrap(d.sample)
                 f.k = k
-                p = Position(k, d.sample, d.alive, d.values["position_m"],
-                             d.raw["Position"], f)
+                p = Position(k, d.sample, d.alive, d.values["position_m"], d.raw["Position"], f)
                 self.positions.append(p)
                 return p
             if self.positions:
@@ -129,19 +128,30 @@ class ControllerLink:
         if alive is None:
             alive = self.tx.take()
         return self.codec.encode(
-            "ValveCommand", {"u1_v": u1, "u2_v": u2, "mode": mode}, alive=alive, sample=k,
-            raw=raw, crc=crc,
+            "ValveCommand",
+            {"u1_v": u1, "u2_v": u2, "mode": mode},
+            alive=alive,
+            sample=k,
+            raw=raw,
+            crc=crc,
         )
 
-    def command(self, k: int, mode: int = ACTIVE, u1: float = 0.0, u2: float = 5.0,
-                **kw: object) -> bytes:
+    def command(
+        self, k: int, mode: int = ACTIVE, u1: float = 0.0, u2: float = 5.0, **kw: object
+    ) -> bytes:
         data = self.command_frame(k, mode, u1, u2, **kw)  # type: ignore[arg-type]
         self.send_raw(0x110, data)
         return data
 
-    def canopen_command(self, k: int, mode: int, u1: float, u2: float,
-                        which: tuple[str, ...] = ("PDV_RPDO1", "PRV_RPDO1"),
-                        modes: dict[str, int] | None = None) -> dict[str, bytes]:
+    def canopen_command(
+        self,
+        k: int,
+        mode: int,
+        u1: float,
+        u2: float,
+        which: tuple[str, ...] = ("PDV_RPDO1", "PRV_RPDO1"),
+        modes: dict[str, int] | None = None,
+    ) -> dict[str, bytes]:
         sent = {}
         for name in which:
             value = {"PDV_RPDO1": {"u1_v": u1}, "PRV_RPDO1": {"u2_v": u2}}[name]
@@ -173,12 +183,25 @@ class PlantLink:
         self.frames.append(f)
         return f
 
-    def position_frame(self, k: int, y: float, *, alive: int | None = None,
-                       raw: dict[str, int] | None = None, crc: int | None = None) -> bytes:
+    def position_frame(
+        self,
+        k: int,
+        y: float,
+        *,
+        alive: int | None = None,
+        raw: dict[str, int] | None = None,
+        crc: int | None = None,
+    ) -> bytes:
         if alive is None:
             alive = self.tx.take()
-        return self.codec.encode("SensorPosition", {"position_m": y, "sensor_status": 0},
-                                 alive=alive, sample=k, raw=raw, crc=crc)
+        return self.codec.encode(
+            "SensorPosition",
+            {"position_m": y, "sensor_status": 0},
+            alive=alive,
+            sample=k,
+            raw=raw,
+            crc=crc,
+        )
 
     def send_raw(self, frame_id: int, data: bytes) -> Frame:
         t, mono = time.time(), time.monotonic()  # both taken before the frame leaves
@@ -189,16 +212,25 @@ class PlantLink:
 
     def send_valve_state(self, state: int) -> None:
         """PlantPressures and PlantStatus with this ValveState (the rest plausible)."""
-        p = self.codec.encode("PlantPressures", {"p1_pa": 20e5, "p2_pa": 20e5, "ps_pa": 50e5,
-                                                 "valve_state": state},
-                              alive=self.tel_tx["PlantPressures"].take())
+        p = self.codec.encode(
+            "PlantPressures",
+            {"p1_pa": 20e5, "p2_pa": 20e5, "ps_pa": 50e5, "valve_state": state},
+            alive=self.tel_tx["PlantPressures"].take(),
+        )
         self.send_raw(0x300, p)
-        s = self.codec.encode("PlantStatus", {"valve_state": state}, alive=self.tel_tx[
-            "PlantStatus"].take())
+        s = self.codec.encode(
+            "PlantStatus", {"valve_state": state}, alive=self.tel_tx["PlantStatus"].take()
+        )
         self.send_raw(0x303, s)
 
-    def collect(self, timeout: float, *, until_command: int | None = None,
-                with_status: bool = False, status_wait: float = 0.05 * SLOW) -> list[Frame]:
+    def collect(
+        self,
+        timeout: float,
+        *,
+        until_command: int | None = None,
+        with_status: bool = False,
+        status_wait: float = 0.05 * SLOW,
+    ) -> list[Frame]:
         """Frames received within ``timeout``; with ``until_command`` (a 16-bit counter), stop
         once the ValveCommand carrying it arrived (and, ``with_status``, the ControllerStatus
         carrying it and a ControllerObserver after it, waited for ``status_wait`` at most)."""

@@ -119,8 +119,13 @@ def execute(st: Started) -> Run:
     return run
 
 
-def run_scenarios(scns: list[Scenario], bus_spec_for: Callable[[str], BusSpec], workdir: Path,
-                  *, start_together: bool) -> dict[str, Run]:
+def run_scenarios(
+    scns: list[Scenario],
+    bus_spec_for: Callable[[str], BusSpec],
+    workdir: Path,
+    *,
+    start_together: bool,
+) -> dict[str, Run]:
     """Run the scenarios one after the other; with ``start_together`` all processes are started
     first (their start-up, ~1-2 s each, overlaps; only for processes that wait for this side,
     on buses of their own)."""
@@ -166,8 +171,18 @@ BAD_CLASSES = (
 
 def _lockstep_args(bus_spec: BusSpec, out: Path) -> list[str]:
     return [
-        "plant", "--mode", "lockstep", *bus_spec.args(), "--duration-s", "10",
-        "--no-disturbance", "--out", str(out), "--no-log", "--lockstep-give-up-s", "20",
+        "plant",
+        "--mode",
+        "lockstep",
+        *bus_spec.args(),
+        "--duration-s",
+        "10",
+        "--no-disturbance",
+        "--out",
+        str(out),
+        "--no-log",
+        "--lockstep-give-up-s",
+        "20",
     ]
 
 
@@ -176,8 +191,9 @@ def _lockstep_drive(run: Run, link: ControllerLink, proc: Proc) -> None:
     # the end: section 6, SIGTERM while the plant waits for the answer to its last sample
 
 
-LOCKSTEP_PLANT = Scenario("plant-lockstep", "plant", "HIL-PLANT-T0", _lockstep_args,
-                          ControllerLink, _lockstep_drive)
+LOCKSTEP_PLANT = Scenario(
+    "plant-lockstep", "plant", "HIL-PLANT-T0", _lockstep_args, ControllerLink, _lockstep_drive
+)
 
 
 def _expect(p: Position | None, what: str) -> Position:
@@ -350,9 +366,20 @@ CANOPEN_INCOMPLETE = {
 
 def _canopen_plant_args(bus_spec: BusSpec, out: Path) -> list[str]:
     return [
-        "plant", "--profile", "canopen", "--mode", "lockstep", *bus_spec.args(),
-        "--duration-s", "10", "--no-disturbance", "--out", str(out), "--no-log",
-        "--lockstep-give-up-s", "20",
+        "plant",
+        "--profile",
+        "canopen",
+        "--mode",
+        "lockstep",
+        *bus_spec.args(),
+        "--duration-s",
+        "10",
+        "--no-disturbance",
+        "--out",
+        str(out),
+        "--no-log",
+        "--lockstep-give-up-s",
+        "20",
     ]
 
 
@@ -384,8 +411,14 @@ def _canopen_plant_drive(run: Run, link: ControllerLink, proc: Proc) -> None:
     run.phases["canopen"] = {"answers": answers, "incomplete": incomplete}
 
 
-CANOPEN_PLANT = Scenario("plant-canopen", "plant", "HIL-PLANT-T0", _canopen_plant_args,
-                         lambda bus: ControllerLink(bus, "canopen"), _canopen_plant_drive)
+CANOPEN_PLANT = Scenario(
+    "plant-canopen",
+    "plant",
+    "HIL-PLANT-T0",
+    _canopen_plant_args,
+    lambda bus: ControllerLink(bus, "canopen"),
+    _canopen_plant_drive,
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -410,9 +443,17 @@ RT_REACTIVATE = 130  # ACTIVE again from here
 
 def _realtime_args(bus_spec: BusSpec, out: Path) -> list[str]:
     return [
-        "plant", "--mode", "realtime", *bus_spec.args(), "--rate-hz", str(RATE_REALTIME),
-        "--duration-s", str(REALTIME_SAMPLES / RATE_REALTIME), "--no-disturbance",
-        "--out", str(out),  # with the bus log (OUT/bus.log), the other runs without
+        "plant",
+        "--mode",
+        "realtime",
+        *bus_spec.args(),
+        "--rate-hz",
+        str(RATE_REALTIME),
+        "--duration-s",
+        str(REALTIME_SAMPLES / RATE_REALTIME),
+        "--no-disturbance",
+        "--out",
+        str(out),  # with the bus log (OUT/bus.log), the other runs without
     ]
 
 
@@ -421,8 +462,9 @@ def _realtime_drive(run: Run, link: ControllerLink, proc: Proc) -> None:
     run.rc = proc.wait(20.0 * SLOW)  # it stops by itself after --duration-s
 
 
-REALTIME_PLANT = Scenario("plant-realtime", "plant", "HIL-PLANT-T0", _realtime_args,
-                          ControllerLink, _realtime_drive)
+REALTIME_PLANT = Scenario(
+    "plant-realtime", "plant", "HIL-PLANT-T0", _realtime_args, ControllerLink, _realtime_drive
+)
 
 
 def _drive_realtime(run: Run, link: ControllerLink) -> None:
@@ -495,9 +537,17 @@ class PlantDriver:
         self.link = link
         self.log: list[Exchange] = []
 
-    def step(self, k: int, offset: float = OFFSET_M, *, wait: float = 2.0, tag: str = "",
-             data: bytes | None = None, expect_answer: bool = True,
-             frame_id: int = 0x100) -> Exchange:
+    def step(
+        self,
+        k: int,
+        offset: float = OFFSET_M,
+        *,
+        wait: float = 2.0,
+        tag: str = "",
+        data: bytes | None = None,
+        expect_answer: bool = True,
+        frame_id: int = 0x100,
+    ) -> Exchange:
         if data is None:
             data = self.link.position_frame(k, reference(k) + offset)
         wait *= SLOW
@@ -514,8 +564,17 @@ class PlantDriver:
 
 def _ctrl_args(*extra: str) -> Callable[[BusSpec, Path], list[str]]:
     def args(bus_spec: BusSpec, out: Path) -> list[str]:
-        return ["controller", *bus_spec.args(), "--out", str(out), "--trajectory",
-                CTRL_TRAJECTORY, "--rate-hz", str(CTRL_RATE), *extra]
+        return [
+            "controller",
+            *bus_spec.args(),
+            "--out",
+            str(out),
+            "--trajectory",
+            CTRL_TRAJECTORY,
+            "--rate-hz",
+            str(CTRL_RATE),
+            *extra,
+        ]
 
     return args
 
@@ -542,8 +601,13 @@ def _main_drive(run: Run, link: Any, proc: Proc) -> None:
 # the controller with a long position timeout (like `hil run --mode lockstep`): this plant
 # paces the samples by the answers, so wall-clock gaps mean nothing there
 CONTROLLER_MAIN = Scenario(
-    "controller-main", "controller", "HIL-CONTROLLER-READY",
-    _ctrl_args("--position-timeout-s", "10", "--idle-timeout-s", "5"), _plant_link, _main_drive)
+    "controller-main",
+    "controller",
+    "HIL-CONTROLLER-READY",
+    _ctrl_args("--position-timeout-s", "10", "--idle-timeout-s", "5"),
+    _plant_link,
+    _main_drive,
+)
 
 
 def _drive_controller(run: Run, drv: PlantDriver) -> None:
@@ -665,8 +729,7 @@ def _timeout_drive(run: Run, link: Any, proc: Proc) -> None:
     last = drv.log[-1]
     last_tx = next(f for f in reversed(link.frames) if f.direction == "tx")
     silence = link.collect(3.75 * POSITION_TIMEOUT_S)  # no positions: the safe command, repeated
-    run.phases["timeout"] = {"last_k": k - 1, "last": last, "last_tx": last_tx,
-                             "silence": silence}
+    run.phases["timeout"] = {"last_k": k - 1, "last": last, "last_tx": last_tx, "silence": silence}
     # the first position after the timeout: untrusted (section 2.1), so no answer is waited for
     resumed = [drv.step(k, wait=0.002, expect_answer=False, tag="untrusted")]
     k += 1
@@ -681,10 +744,17 @@ def _timeout_drive(run: Run, link: Any, proc: Proc) -> None:
 
 # the controller with its default position timeout (20 ms)
 CONTROLLER_TIMEOUT = Scenario(
-    "controller-timeout", "controller", "HIL-CONTROLLER-READY",
-    _ctrl_args("--idle-timeout-s", "0.5",
-               *(["--position-timeout-s", str(POSITION_TIMEOUT_S)] if EMULATED else [])),
-    _plant_link, _timeout_drive)
+    "controller-timeout",
+    "controller",
+    "HIL-CONTROLLER-READY",
+    _ctrl_args(
+        "--idle-timeout-s",
+        "0.5",
+        *(["--position-timeout-s", str(POSITION_TIMEOUT_S)] if EMULATED else []),
+    ),
+    _plant_link,
+    _timeout_drive,
+)
 
 DURATION_SAMPLES = 20  # --duration-s 0.02 at 1 kHz
 
@@ -704,9 +774,20 @@ def _duration_drive(run: Run, link: Any, proc: Proc) -> None:
 
 
 CONTROLLER_DURATION = Scenario(
-    "controller-duration", "controller", "HIL-CONTROLLER-READY",
-    _ctrl_args("--position-timeout-s", "10", "--idle-timeout-s", "5", "--duration-s",
-               str(DURATION_SAMPLES / CTRL_RATE)), _plant_link, _duration_drive)
+    "controller-duration",
+    "controller",
+    "HIL-CONTROLLER-READY",
+    _ctrl_args(
+        "--position-timeout-s",
+        "10",
+        "--idle-timeout-s",
+        "5",
+        "--duration-s",
+        str(DURATION_SAMPLES / CTRL_RATE),
+    ),
+    _plant_link,
+    _duration_drive,
+)
 
 
 def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
@@ -715,9 +796,11 @@ def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
     before = link.collect(0.5)
     log = []
     for k in range(CTRL_START, CTRL_START + 30):
-        data = link.codec.encode("PositionSensor_TPDO1",
-                                 {"position_m": reference(k) + OFFSET_M, "sensor_status": 0},
-                                 sample=k)
+        data = link.codec.encode(
+            "PositionSensor_TPDO1",
+            {"position_m": reference(k) + OFFSET_M, "sensor_status": 0},
+            sample=k,
+        )
         link.send_raw(0x185, data)
         got: list[Any] = []
         deadline = time.monotonic() + (10.0 if k == CTRL_START else 2.0) * SLOW
@@ -726,8 +809,9 @@ def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
             if f is None:
                 break
             got.append(f)
-            ids = {g.frame_id for g in got if g.decoded is not None
-                   and g.decoded.sample == k % 65536}
+            ids = {
+                g.frame_id for g in got if g.decoded is not None and g.decoded.sample == k % 65536
+            }
             if {0x210, 0x211} <= ids:
                 break
         log.append(Exchange(k, data, got))
@@ -738,8 +822,12 @@ def _canopen_drive(run: Run, link: Any, proc: Proc) -> None:
 
 
 CONTROLLER_CANOPEN = Scenario(
-    "controller-canopen", "controller", "HIL-CONTROLLER-READY",
+    "controller-canopen",
+    "controller",
+    "HIL-CONTROLLER-READY",
     _ctrl_args("--profile", "canopen", "--position-timeout-s", "10", "--idle-timeout-s", "0.3"),
-    _canopen_plant_link, _canopen_drive)
+    _canopen_plant_link,
+    _canopen_drive,
+)
 
 CONTROLLERS = [CONTROLLER_MAIN, CONTROLLER_TIMEOUT, CONTROLLER_DURATION, CONTROLLER_CANOPEN]

@@ -56,8 +56,9 @@ def test_controller_frames_follow_the_sender_rules(ctrl: Run, ctrl_timeout: Run)
         link = run.link
         frames = [f for f in link.frames if f.direction == "rx"]
         assert len(frames) > 50
-        assert sender_rule_violations(frames, link.codec, CONTROLLER_IDS,
-                                      repeats_allowed=True) == []
+        assert (
+            sender_rule_violations(frames, link.codec, CONTROLLER_IDS, repeats_allowed=True) == []
+        )
 
 
 def test_every_sample_answered_once_with_its_counter(ctrl: Run) -> None:
@@ -70,8 +71,9 @@ def test_every_sample_answered_once_with_its_counter(ctrl: Run) -> None:
     for ex in log:
         if ex.expected:
             assert [c.decoded.sample for c in commands(ex)] == [ex.k % 65536], (ex.k, ex.tag)
-    repeated = {ph["k"] % 65536 for key, ph in ctrl.phase("inputs").items()
-                if key.startswith("repeat")}
+    repeated = {
+        ph["k"] % 65536 for key, ph in ctrl.phase("inputs").items() if key.startswith("repeat")
+    }
     for counter, n in per_counter.items():
         assert n == (2 if counter in repeated else 1), (counter, n)
 
@@ -98,8 +100,11 @@ def test_time_base_and_tracking_error_sign(ctrl: Run) -> None:
     """Sections 1.3 and 2.2: t_k = k T with k from the first counter seen (65530, unwrapped
     after 65535); this plant sits 2 mm beyond the reference: TrackingError = y - yd = +2 mm."""
     wrap_k = {ex.k % 65536 for ex in sc_log(ctrl) if ex.tag == "wrap"}
-    errs = [f.decoded.values["tracking_error_m"] for f in rx_frames(ctrl.link.frames, 0x400)
-            if f.decoded.sample in wrap_k]
+    errs = [
+        f.decoded.values["tracking_error_m"]
+        for f in rx_frames(ctrl.link.frames, 0x400)
+        if f.decoded.sample in wrap_k
+    ]
     assert len(errs) == 5
     np.testing.assert_allclose(errs, sc.OFFSET_M, atol=1e-4)
     z = ctrl.npz
@@ -205,8 +210,9 @@ def test_valve_fault_is_acknowledged(ctrl: Run) -> None:
     cmds = [commands(ex)[0] for ex in after]
     assert all(c.decoded.raw["Mode"] in (HOLD, DISABLE) for c in cmds)
     assert all(is_safe(c) for c in cmds)
-    states = [f.decoded.raw["ControllerState"] for ex in after for f in ex.got
-              if f.frame_id == 0x400]
+    states = [
+        f.decoded.raw["ControllerState"] for ex in after for f in ex.got if f.frame_id == 0x400
+    ]
     assert states and all(s == CTRL_FAULT for s in states)
 
 
@@ -239,8 +245,7 @@ def test_position_timeout_sends_the_safe_command(ctrl_timeout: Run) -> None:
     assert timeout_ms - 0.5 <= delays[0] <= timeout_ms + period_ms + allowance_ms, delays
     assert len(safe) >= 2, f"not repeated: {delays}"
     gaps = np.diff(delays)
-    assert np.all((gaps >= 0.75 * timeout_ms) & (gaps <= 1.5 * timeout_ms + allowance_ms)), (
-        delays)
+    assert np.all((gaps >= 0.75 * timeout_ms) & (gaps <= 1.5 * timeout_ms + allowance_ms)), delays
     alive = [f.decoded.alive for f in safe]
     assert all((b - a) % 15 == 1 for a, b in pairwise(alive)), alive
 
@@ -258,9 +263,13 @@ def test_fault_answers_safe_then_rearms(ctrl_timeout: Run) -> None:
     first_active = modes.index(ACTIVE) + 1  # 1-based among the trusted positions
     assert first_active in (20, 21), f"ACTIVE again at trusted position {first_active}: {modes}"
     assert all(is_safe(a[0]) for a in answers[: first_active - 1])
-    assert all(m == ACTIVE for m in modes[first_active - 1:]), modes
-    states = {ex.k: f.decoded.raw["ControllerState"] for ex in log for f in ex.got
-              if f.frame_id == 0x400 and f.decoded.sample == ex.k % 65536}
+    assert all(m == ACTIVE for m in modes[first_active - 1 :]), modes
+    states = {
+        ex.k: f.decoded.raw["ControllerState"]
+        for ex in log
+        for f in ex.got
+        if f.frame_id == 0x400 and f.decoded.sample == ex.k % 65536
+    }
     assert len(states) >= 4, "no ControllerStatus"
     for k, s in states.items():
         i = k - log[0].k + 1
@@ -277,7 +286,8 @@ def test_duration_counts_answered_samples(controllers: dict[str, Run]) -> None:
     assert len(answered) == sc.DURATION_SAMPLES, (
         f"answered {len(answered)} samples, then stopped; controller.json: "
         f"answered {run.result.get('answered')}, last_k {run.result.get('last_k')}, "
-        f"stopped {run.result.get('stopped')}")
+        f"stopped {run.result.get('stopped')}"
+    )
     assert run.result.get("answered") == sc.DURATION_SAMPLES
 
 

@@ -94,9 +94,7 @@ def test_vector_frames(
 
     # this suite's own bit packing (not cantools) with the CRC byte still 0
     phys = dict(raw_values)
-    raws = {
-        s.name: round((phys.get(s.name, 0) - s.offset) / s.scale) for s in msg.signals
-    }
+    raws = {s.name: round((phys.get(s.name, 0) - s.offset) / s.scale) for s in msg.signals}
     mine = pack_raw(msg, raws)
     # cantools' encoding of the same values from the DBC
     by_cantools = msg.encode({"CRC": 0, **phys}, scaling=True, strict=True)
@@ -111,9 +109,7 @@ def test_vector_frames(
     # the codec of this suite, from logical SI values
     spec_fields = {f.signal: f.name for f in spec.fields.values()}
     logical = {spec_fields[s]: v for s, v in phys.items() if s in spec_fields}
-    ours = codec.encode(
-        name, logical, alive=phys["AliveCounter"], sample=phys["SampleCounter"]
-    )
+    ours = codec.encode(name, logical, alive=phys["AliveCounter"], sample=phys["SampleCounter"])
     assert candump(spec.frame_id, ours) == frame
 
     # and back: cantools decodes the document's frame to the same values

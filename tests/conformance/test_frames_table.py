@@ -14,63 +14,92 @@ DEFAULT_TABLE = [
         "SensorPosition",
         0x100,
         "position",
-        {"Position": (32, True, 1e-7, -0.2, 0.2, "m"), "SensorStatus": (4, False, 1, 0, 15, ""),
-         "SampleCounter": (16, False, 1, 0, 65535, "")},
+        {
+            "Position": (32, True, 1e-7, -0.2, 0.2, "m"),
+            "SensorStatus": (4, False, 1, 0, 15, ""),
+            "SampleCounter": (16, False, 1, 0, 65535, ""),
+        },
     ),
     (
         "ValveCommand",
         0x110,
         "command",
-        {"U1": (16, True, 0.001, -10, 10, "V"), "U2": (16, False, 0.001, 0, 10, "V"),
-         "Mode": (4, False, 1, 0, 2, ""), "SampleCounter": (16, False, 1, 0, 65535, "")},
+        {
+            "U1": (16, True, 0.001, -10, 10, "V"),
+            "U2": (16, False, 0.001, 0, 10, "V"),
+            "Mode": (4, False, 1, 0, 2, ""),
+            "SampleCounter": (16, False, 1, 0, 65535, ""),
+        },
     ),
     (
         "PlantPressures",
         0x300,
         "telemetry",
-        {"P1": (16, False, 0.01, 0, 600, "bar"), "P2": (16, False, 0.01, 0, 600, "bar"),
-         "Ps": (16, False, 0.01, 0, 600, "bar"), "ValveState": (4, False, 1, 0, 3, "")},
+        {
+            "P1": (16, False, 0.01, 0, 600, "bar"),
+            "P2": (16, False, 0.01, 0, 600, "bar"),
+            "Ps": (16, False, 0.01, 0, 600, "bar"),
+            "ValveState": (4, False, 1, 0, 3, ""),
+        },
     ),
     (
         "PlantMotion",
         0x301,
         "telemetry",
-        {"Velocity": (16, True, 2e-5, None, None, "m/s"),
-         "SupplyFlow": (16, True, 0.01, None, None, "L/min"),
-         "PowerDrawn": (16, True, 1, None, None, "W")},
+        {
+            "Velocity": (16, True, 2e-5, None, None, "m/s"),
+            "SupplyFlow": (16, True, 0.01, None, None, "L/min"),
+            "PowerDrawn": (16, True, 1, None, None, "W"),
+        },
     ),
-    ("PlantEnergy", 0x302, "telemetry", {"EnergyDrawn": (24, True, 1, None, None, "J"),
-                                         "EnergyThrottle": (24, False, 1, None, None, "J")}),
+    (
+        "PlantEnergy",
+        0x302,
+        "telemetry",
+        {
+            "EnergyDrawn": (24, True, 1, None, None, "J"),
+            "EnergyThrottle": (24, False, 1, None, None, "J"),
+        },
+    ),
     (
         "PlantStatus",
         0x303,
         "telemetry",
-        {"ValveState": (4, False, 1, 0, 3, ""), "RejectedFrames": (16, False, 1, 0, 65535, ""),
-         "MissedSamples": (16, False, 1, 0, 65535, ""),
-         "WatchdogTrips": (16, False, 1, 0, 65535, "")},
+        {
+            "ValveState": (4, False, 1, 0, 3, ""),
+            "RejectedFrames": (16, False, 1, 0, 65535, ""),
+            "MissedSamples": (16, False, 1, 0, 65535, ""),
+            "WatchdogTrips": (16, False, 1, 0, 65535, ""),
+        },
     ),
     (
         "ControllerStatus",
         0x400,
         "status",
-        {"ControllerState": (4, False, 1, 0, 3, ""),
-         "TrackingError": (16, True, None, -0.032, 0.032, "m"),
-         "VelocityEstimate": (16, True, 2e-5, None, None, "m/s"),
-         "SampleCounter": (16, False, 1, 0, 65535, "")},
+        {
+            "ControllerState": (4, False, 1, 0, 3, ""),
+            "TrackingError": (16, True, None, -0.032, 0.032, "m"),
+            "VelocityEstimate": (16, True, 2e-5, None, None, "m/s"),
+            "SampleCounter": (16, False, 1, 0, 65535, ""),
+        },
     ),
     (
         "ControllerObserver",
         0x401,
         "status",
-        {"Saturated": (4, False, 1, 0, 15, ""), "X3Estimate": (16, True, None, None, None, None),
-         "X4Estimate": (16, True, None, None, None, None),
-         "D1Estimate": (16, True, None, None, None, None)},
+        {
+            "Saturated": (4, False, 1, 0, 15, ""),
+            "X3Estimate": (16, True, None, None, None, None),
+            "X4Estimate": (16, True, None, None, None, None),
+            "D1Estimate": (16, True, None, None, None, None),
+        },
     ),
 ]
 
 
-@pytest.mark.parametrize(("name", "frame_id", "group", "signals"), DEFAULT_TABLE,
-                         ids=[row[0] for row in DEFAULT_TABLE])
+@pytest.mark.parametrize(
+    ("name", "frame_id", "group", "signals"), DEFAULT_TABLE, ids=[row[0] for row in DEFAULT_TABLE]
+)
 def test_default_profile_frames(name: str, frame_id: int, group: str, signals: dict) -> None:
     codec = Codec("default")
     spec = codec.spec(name)
@@ -130,7 +159,11 @@ def test_enumerations() -> None:
     assert codec.signal("PlantPressures", "ValveState").choices == states
     assert codec.signal("PlantStatus", "ValveState").choices == states
     assert codec.signal("ControllerStatus", "ControllerState").choices == {
-        0: "INIT", 1: "ACTIVE", 2: "FAULT", 3: "HOLD"}
+        0: "INIT",
+        1: "ACTIVE",
+        2: "FAULT",
+        3: "HOLD",
+    }
 
 
 def test_canopen_profile() -> None:

@@ -22,8 +22,17 @@ PLANT_IDS = {0x100, 0x300, 0x301, 0x302, 0x303}
 # usable frames arrived (the second is acted upon); nothing says any other class costs trust
 GOODS_NEEDED = {"wrong_crc": 2, "wrong_sequence": 2}
 # section 1.1 "MUST reject (and count)"; section 3 "rejected future_sample"
-COUNTED = {"wrong_crc", "wrong_dlc", "unknown_id", "extended_id", "u2_out_of_range",
-           "u1_out_of_range", "unknown_mode", "alive_15", "future_sample"}
+COUNTED = {
+    "wrong_crc",
+    "wrong_dlc",
+    "unknown_id",
+    "extended_id",
+    "u2_out_of_range",
+    "u1_out_of_range",
+    "unknown_mode",
+    "alive_15",
+    "future_sample",
+}
 
 
 def ys(run: Run) -> dict[int, float]:
@@ -97,8 +106,13 @@ def test_command_applies_over_the_interval_of_its_sample(lockstep: Run) -> None:
     for k in range(0, 80):
         d = codec.decode(0x110, bytes.fromhex(acted[k]))
         if (z["u1_v"][k], z["u2_v"][k]) != (d.values["u1_v"], d.values["u2_v"]):
-            wrong.append((k, (float(z["u1_v"][k]), float(z["u2_v"][k])),
-                          (d.values["u1_v"], d.values["u2_v"])))
+            wrong.append(
+                (
+                    k,
+                    (float(z["u1_v"][k]), float(z["u2_v"][k])),
+                    (d.values["u1_v"], d.values["u2_v"]),
+                )
+            )
     assert wrong == [], "(k, applied over [t_k, t_k+1), the command answering k)"
     y = ys(lockstep)
     assert y[1] > y[0], "the command answering 0 applies over [t0, t1)"
@@ -141,7 +155,8 @@ def test_bad_input_is_not_acted_upon(lockstep: Run, cls: str) -> None:
     assert acted_at_k[0] in goods, f"sample {k} was answered by {acted_at_k[0]}, not by {goods}"
     needed = goods.index(acted_at_k[0]) + 1
     assert needed == GOODS_NEEDED.get(cls, 1), (
-        f"{cls}: the valid answer number {needed} was the one taken")
+        f"{cls}: the valid answer number {needed} was the one taken"
+    )
 
 
 @pytest.mark.parametrize("cls", sorted(COUNTED))

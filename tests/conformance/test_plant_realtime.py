@@ -32,7 +32,8 @@ def state_at(run: Run, k: int) -> int:
     tel = run.link.telemetry.get(k, {})
     assert "PlantStatus" in tel, f"no PlantStatus with sample {k}; errors: {run.errors}"
     assert int(tel["PlantPressures"].values["valve_state"]) == int(
-        tel["PlantStatus"].values["valve_state"]), "the two ValveState signals disagree"
+        tel["PlantStatus"].values["valve_state"]
+    ), "the two ValveState signals disagree"
     return int(tel["PlantStatus"].values["valve_state"])
 
 
@@ -87,7 +88,8 @@ def test_unsolicited_command_is_not_an_answer(realtime: Run) -> None:
     assert unsolicited.hex() not in a, (
         f"the command for {k} sent before sample {k} existed was acted upon as its answer "
         f"(actuated {[(kk, d) for d, kk in a.items() if kk == k]}); "
-        f"counters {realtime.counters()}")
+        f"counters {realtime.counters()}"
+    )
     assert a.get(answer.hex()) == k
 
 
@@ -124,8 +126,11 @@ def test_watchdog_trips_after_10_samples(realtime: Run) -> None:
     """Section 3: in HOLD, no valid command for watchdog_samples (10) samples -> FAULT, reported
     in the telemetry; plant.json lists the trip."""
     assert realtime.result["safety"]["watchdog_samples"] == 10
-    acted_ks = [int(k) for k, fid, _ in realtime.result["actuated"]
-                if int(fid) == 0x110 and int(k) < sc.RT_WATCHDOG.start]
+    acted_ks = [
+        int(k)
+        for k, fid, _ in realtime.result["actuated"]
+        if int(fid) == 0x110 and int(k) < sc.RT_WATCHDOG.start
+    ]
     last = max(acted_ks)  # the last command in force before the silence
     assert state_at(realtime, 60) == VALVE_HOLD, "not before 10 samples"
     trips = events(realtime, "-> FAULT")

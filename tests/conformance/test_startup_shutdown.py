@@ -11,24 +11,89 @@ from .nodes import EMULATED, SLOW
 from .scenarios import Run
 
 PLANT_JSON_KEYS = {
-    "samples", "energy_j", "kinetic_change_j", "counters", "missed_samples", "e2e",
-    "valve_state", "events", "safety", "status", "bus", "bus_config", "profile", "mode",
-    "realtime", "machine", "plant_faults", "actuated", "first_seen", "slips", "catch_up",
-    "compile_s", "log", "log_frames",
+    "samples",
+    "energy_j",
+    "kinetic_change_j",
+    "counters",
+    "missed_samples",
+    "e2e",
+    "valve_state",
+    "events",
+    "safety",
+    "status",
+    "bus",
+    "bus_config",
+    "profile",
+    "mode",
+    "realtime",
+    "machine",
+    "plant_faults",
+    "actuated",
+    "first_seen",
+    "slips",
+    "catch_up",
+    "compile_s",
+    "log",
+    "log_frames",
 }
 PLANT_NPZ_KEYS = {
-    "t_s", "y_m", "u1_v", "u2_v", "v_mps", "p1_pa", "p2_pa", "ps_pa", "x3_mps2",
-    "x3_rate_mps3", "lumped_x4_mps3", "d1_mps2", "d2_mps3", "supply_flow_m3ps", "sensor_tx_ns",
-    "deadline_ns", "cmd_rx_ns", "plant_compute_ns", "plant_handling_ns", "switch_s", "answered",
+    "t_s",
+    "y_m",
+    "u1_v",
+    "u2_v",
+    "v_mps",
+    "p1_pa",
+    "p2_pa",
+    "ps_pa",
+    "x3_mps2",
+    "x3_rate_mps3",
+    "lumped_x4_mps3",
+    "d1_mps2",
+    "d2_mps3",
+    "supply_flow_m3ps",
+    "sensor_tx_ns",
+    "deadline_ns",
+    "cmd_rx_ns",
+    "plant_compute_ns",
+    "plant_handling_ns",
+    "switch_s",
+    "answered",
 }
 CONTROLLER_JSON_KEYS = {
-    "answered", "answered_active", "answered_safe", "repeated_samples", "last_k", "counters",
-    "state", "e2e", "events", "fault_reason", "recorded", "recording_dropped", "stopped", "bus",
-    "controller", "realtime", "first_seen", "compile_s",
+    "answered",
+    "answered_active",
+    "answered_safe",
+    "repeated_samples",
+    "last_k",
+    "counters",
+    "state",
+    "e2e",
+    "events",
+    "fault_reason",
+    "recorded",
+    "recording_dropped",
+    "stopped",
+    "bus",
+    "controller",
+    "realtime",
+    "first_seen",
+    "compile_s",
 }
 CONTROLLER_NPZ_KEYS = {
-    "k", "rx_ns", "tx_ns", "controller_compute_ns", "handling_ns", "y_meas_m", "yd_m", "u1_v",
-    "u2_v", "x1_hat_m", "x2_hat_mps", "x3_hat_mps2", "x4_hat_mps3", "d1_hat_mps2",
+    "k",
+    "rx_ns",
+    "tx_ns",
+    "controller_compute_ns",
+    "handling_ns",
+    "y_meas_m",
+    "yd_m",
+    "u1_v",
+    "u2_v",
+    "x1_hat_m",
+    "x2_hat_mps",
+    "x3_hat_mps2",
+    "x4_hat_mps3",
+    "d1_hat_mps2",
 }
 LOG_KEYS = {"log", "log_frames"}
 T0 = re.compile(r"^HIL-PLANT-T0 (\d+)$")
@@ -61,7 +126,8 @@ def test_t0_is_the_monotonic_deadline_of_sample_0(realtime: Run) -> None:
     slips = realtime.result.get("slips") or {}
     moved_ms = (d0 - n) / 1e6
     assert 0 <= moved_ms <= float(slips.get("total_ms", 0.0)) + 1e-6, (
-        f"deadline_ns[0] - n = {moved_ms:.3f} ms, slips {slips}")
+        f"deadline_ns[0] - n = {moved_ms:.3f} ms, slips {slips}"
+    )
     assert int(z["sensor_tx_ns"][0]) >= d0
 
 
@@ -127,11 +193,21 @@ def test_plant_output_files(lockstep: Run, realtime: Run) -> None:
     for run, keys in ((realtime, PLANT_JSON_KEYS), (lockstep, PLANT_JSON_KEYS - LOG_KEYS)):
         assert keys - set(run.result) == set()
         assert PLANT_NPZ_KEYS - set(run.npz) == set()
-        assert run.result["safety"] == {"watchdog_samples": 10, "max_command_age": 3,
-                                        "rearm_commands": 5, "ok_to_trust": 2}
-        for key in ("missed_samples", "late_commands", "watchdog_trips",
-                    "sensor_retransmissions", "answers_to_retransmissions", "overruns",
-                    "skipped_samples"):
+        assert run.result["safety"] == {
+            "watchdog_samples": 10,
+            "max_command_age": 3,
+            "rearm_commands": 5,
+            "ok_to_trust": 2,
+        }
+        for key in (
+            "missed_samples",
+            "late_commands",
+            "watchdog_trips",
+            "sensor_retransmissions",
+            "answers_to_retransmissions",
+            "overruns",
+            "skipped_samples",
+        ):
             assert isinstance(run.result["counters"].get(key, 0), int)
     np.testing.assert_array_equal(realtime.npz["answered"][:30], True)
     assert not realtime.npz["answered"][36]
@@ -149,5 +225,6 @@ def test_controller_output_files(controllers: dict[str, Run]) -> None:
     for name, run in controllers.items():
         assert CONTROLLER_JSON_KEYS - set(run.result) == set(), name
         assert CONTROLLER_NPZ_KEYS - set(run.npz) == set(), name
-        assert run.result["answered"] == (run.result["answered_active"]
-                                          + run.result["answered_safe"]), name
+        assert run.result["answered"] == (
+            run.result["answered_active"] + run.result["answered_safe"]
+        ), name

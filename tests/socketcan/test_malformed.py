@@ -21,19 +21,21 @@ from collections.abc import Callable
 import pytest
 
 from controller.controllers import ControllerConfig, make_controller
-from hil.bus import BusConfig, id_filters, open_bus
-from hil.codec import Codec, Frame, load_profile
-from hil.controller_node import ControllerNode
-from hil.e2e import e2e_p01_crc
-from hil.frames import (
+from hil.bus.config import BusConfig, id_filters, open_bus
+from hil.bus.port import BusPort
+from hil.core.scenario import Scenario
+from hil.nodes.controller import ControllerNode
+from hil.nodes.plant import PlantEmulator
+from hil.wire.codec import Codec
+from hil.wire.e2e import e2e_p01_crc
+from hil.wire.frames import (
     PositionSample,
     ValveCommand,
     encode_command,
     encode_position,
 )
-from hil.io import BusPort
-from hil.plant_node import PlantEmulator
-from hil.sim import Scenario
+from hil.wire.profile import load_profile
+from hil.wire.types import Frame
 
 CANSEND = shutil.which("cansend")
 pytestmark = [

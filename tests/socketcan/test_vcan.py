@@ -9,13 +9,15 @@ import can
 import numpy as np
 import pytest
 
-from hil.bus import BusConfig, id_filters, open_bus, to_message
-from hil.codec import Codec, load_profile
-from hil.frames import PositionSample, ValveCommand, encode_command, encode_position
-from hil.io import BusPort
-from hil.run import run_inprocess
-from hil.sim import Scenario, simulate
-from hil.wire import WireModel
+from hil.analysis.resolution import ProfileResolution
+from hil.analysis.sim import simulate
+from hil.bus.config import BusConfig, id_filters, open_bus, to_message
+from hil.bus.port import BusPort
+from hil.core.scenario import Scenario
+from hil.orchestration.inprocess import run_inprocess
+from hil.wire.codec import Codec
+from hil.wire.frames import PositionSample, ValveCommand, encode_command, encode_position
+from hil.wire.profile import load_profile
 
 pytestmark = pytest.mark.socketcan
 VCAN = BusConfig("socketcan", "vcan0")
@@ -59,7 +61,7 @@ def test_kernel_receive_filters_drop_other_ids() -> None:
 def test_lockstep_loop_on_vcan0_equals_offline() -> None:
     sc = Scenario(duration_s=0.3)
     result, emu, node = run_inprocess("ofdesc", sc, interface="socketcan", channel="vcan0")
-    wire = WireModel("default")
+    wire = ProfileResolution("default")
     offline = simulate("ofdesc", sc, measure=wire.measure, actuate=wire.actuate)
     # lockstep must not depend on speed (this runs in a slow VM in CI): if it differs, the
     # counters usually say why (a wall-clock timeout that fired, a retransmission)

@@ -1,0 +1,153 @@
+"""The controller application (``hil controller``): a thin composition root, and all a rig needs.
+
+Profile -> codec; options -> controller (algorithm, nominal model, rig knowledge), node, bus,
+real-time settings; then the controller runner. It imports nothing of the plant's dynamics, the
+emulator, the offline analysis or plotting (an import-linter contract checks it), so this is the
+binary that moves to a real valve/sensor network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+from controller.controllers import ControllerConfig, make_controller
+from hil.bus.config import (
+    bus_config_from_args,
+    id_filters,
+    open_bus,
+)
+from hil.bus.port import BusPort
+from hil.core.config import load_plant_params, plant_params_to_mapping
+from hil.core.errors import HilError
+from hil.core.files import write_json, write_npz
+from hil.core.rig import rig_from_args, rig_sets_valves, with_valves
+from hil.core.signals import StopFlag
+from hil.faults.bus import with_faults
+from hil.faults.spec import parse_faults, senders_for
+from hil.nodes.controller import (
+    ControllerNode,
+    ControllerRunSettings,
+    ControllerSafety,
+    run_controller,
+    warm_up,
+)
+from hil.rt.settings import (
+    apply_realtime,
+    options_from_args,
+    release_realtime,
+)
+from hil.wire.codec import Codec
+from hil.wire.profile import load_profile
+from plant_emulator.jit import cache_dir as jit_cache_dir
+
+_log = logging.getLogger(__name__)
+
+READY = "HIL-CONTROLLER-READY"
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    from controller.trajectory import parse_trajectory
+
+    codec = Codec(load_profile(args.profile))
+    nominal = load_plant_params(args.nominal_plant)
+    base = ControllerConfig(model=nominal)
+    rig, valves, compensation = rig_from_args(args)
+    config = dataclasses.replace(
+        base,
+        model=with_valves(nominal, valves) if rig_sets_valves(args) else nominal,
+        rig=rig,
+        compensation=compensation,
+        observer=dataclasses.replace(base.observer, discretisation=args.discretisation),
+        supply=dataclasses.replace(base.supply, use_load_estimate=not args.no_load_estimate),
+    )
+    period = 1.0 / args.rate_hz
+    ctrl = make_controller(args.controller, config, parse_trajectory(args.trajectory), period)
+    samples = round(args.duration_s * args.rate_hz) if args.duration_s else None
+    node = ControllerNode(
+        ctrl,
+        codec,
+        period,
+        samples=samples,
+        status_every=args.status_every,
+        safety=ControllerSafety(position_timeout_s=args.position_timeout_s),
+        record_samples=args.record_samples,
+    )
+    out_dir = Path(args.out) if args.out else None
+    rules = [r for r in parse_faults(args.faults, senders_for(codec)) if r.node == "controller"]
+    bus_cfg = with_faults(
+        bus_config_from_args(args),
+        rules,
+        args.fault_seed,
+        out_dir / "faults_controller.json" if out_dir else None,
+    )
+    ids = {(m.frame_id, m.is_extended) for m in codec.messages("position")}
+    ids |= {
+        (m.frame_id, m.is_extended)
+        for m in codec.messages("telemetry")
+        if "valve_state" in m.fields
+    }
+    port = BusPort(
+        open_bus(bus_cfg, can_filters=id_filters(ids)),
+        modelled_bitrate=bus_cfg.bitrate if args.bus_timing else None,
+    )
+    _log.info(
+        f"hil controller: {args.controller.upper()} on {bus_cfg.describe()}, profile {args.profile}"
+    )
+    warm = warm_up(codec, ctrl)
+    _log.info(
+        f"hil controller: compiled kernels ready in {warm:.2f} s (numba cache {jit_cache_dir()})"
+    )
+    rt_opts = options_from_args(args)
+    rt = apply_realtime(rt_opts)
+    _log.info(f"hil controller: real-time settings: {rt.describe()}")
+    flag = StopFlag()
+    print(READY, flush=True)
+    if args.wait_for_go:
+        sys.stdin.readline()
+        while port.recv(0.0) is not None:  # what queued up while waiting is old news
+            pass
+        _log.info("hil controller: taking over now")
+    why = "error"
+    try:
+        why = run_controller(
+            node,
+            port.send,
+            port.recv,
+            ControllerRunSettings(
+                idle_timeout_s=args.idle_timeout_s,
+                wait=args.wait,
+                spin_s=args.spin_us * 1e-6,
+                period_s=period,
+            ),
+            stop=lambda: flag.stop,
+            idle=port.flush,
+        )
+    except HilError as exc:
+        _log.info(f"hil controller: {exc}")
+        why = f"error: {exc}"
+    finally:
+        release_realtime(rt_opts)
+        if args.out:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            res = node.result()
+            res.update(
+                {
+                    "stopped": why,
+                    "bus": port.stats(),
+                    "controller": args.controller,
+                    "realtime": rt.as_dict(),
+                    "first_seen": node.first_seen,
+                    "compile_s": warm,
+                    "nominal_model": plant_params_to_mapping(config.model),
+                }
+            )
+            write_npz(out / "controller.npz", node.arrays())
+            write_json(out / "controller.json", res)
+        port.close()
+    _log.info(f"hil controller: stopped ({why}) after {node.answered} samples")
+    return 0 if not why.startswith("error") else 1

@@ -1,0 +1,144 @@
+"""The emulator application (``hil plant``): a thin composition root.
+
+Profile -> codec; options -> bus (behind the fault injector if asked), scenario, emulator node,
+real-time settings; then the plant runner, and the results written however the run ends
+(SIGTERM included). The emulator is the time master on the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from pathlib import Path
+
+from hil.bus.config import (
+    bus_config_from_args,
+    open_bus,
+)
+from hil.bus.port import BusPort
+from hil.cli.scenario import scenario_from_args
+from hil.core.errors import HilError
+from hil.core.files import write_json, write_npz
+from hil.core.signals import StopFlag
+from hil.faults.bus import with_faults
+from hil.faults.plant import PlantFaults
+from hil.faults.spec import parse_faults, senders_for
+from hil.nodes.plant import PlantEmulator, PlantRunSettings, run_plant, warm_up
+from hil.rt.settings import (
+    apply_realtime,
+    machine_info,
+    options_from_args,
+    release_realtime,
+)
+from hil.wire.codec import Codec
+from hil.wire.profile import load_profile
+from plant_emulator.jit import cache_dir as jit_cache_dir
+
+_log = logging.getLogger(__name__)
+
+PLANT_T0 = "HIL-PLANT-T0"  # followed by the monotonic time of sample 0, in ns
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    flag = StopFlag()  # first: a SIGTERM during start-up still ends in written results
+    scenario, _ = scenario_from_args(args)
+    codec = Codec(load_profile(args.profile))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rules = [r for r in parse_faults(args.faults, senders_for(codec)) if r.node == "plant"]
+    bus_cfg = with_faults(
+        bus_config_from_args(args), rules, args.fault_seed, out / "faults_plant.json"
+    )
+    _log.info(
+        f"hil plant: {bus_cfg.describe()}, profile {args.profile}, {args.mode}, "
+        f"{scenario.rate_hz:g} Hz, {scenario.duration_s:g} s"
+    )
+    log_path = None if args.no_log else (Path(args.log) if args.log else out / "bus.log")
+    port = BusPort(
+        open_bus(bus_cfg),
+        record=not args.no_log,
+        channel_name=bus_cfg.channel or "can0",
+        modelled_bitrate=bus_cfg.bitrate if args.bus_timing else None,
+        log_path=log_path,
+    )
+    plant_rules = [r for r in rules if not r.is_bus]
+    emu = PlantEmulator(
+        scenario,
+        codec,
+        telemetry_every=args.telemetry_every,
+        faults=PlantFaults(plant_rules, args.fault_seed) if plant_rules else None,
+    )
+    for r in rules:
+        _log.info(f"hil plant: fault injected: {r.describe()}")
+    settings = PlantRunSettings(
+        mode=args.mode,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        lockstep_give_up_s=args.lockstep_give_up_s,
+        start_delay_s=args.start_delay_s,
+        catch_up=args.catch_up,
+        slip_threshold_s=args.slip_threshold_s,
+        wait=args.wait,
+        spin_s=args.spin_us * 1e-6,
+    )
+    warm = warm_up(codec)
+    _log.info(f"hil plant: compiled kernels ready in {warm:.2f} s (numba cache {jit_cache_dir()})")
+    rt_opts = options_from_args(args)
+    rt = apply_realtime(rt_opts)
+    _log.info(f"hil plant: real-time settings: {rt.describe()}")
+    every = max(1, round(scenario.rate_hz))
+    status = "done"
+
+    def progress(k: int) -> None:
+        if (k + 1) % every == 0:
+            _log.info(
+                f"  plant: {(k + 1) / scenario.rate_hz:6.1f} / {scenario.duration_s:g} s, "
+                f"missed {emu.counters.get('missed_samples')}, rejected {emu.rejected()}"
+            )
+
+    try:
+        run_plant(
+            emu,
+            port.send,
+            port.recv_stamped,
+            settings,
+            on_sample=progress,
+            on_start=lambda t0: print(f"{PLANT_T0} {t0}", flush=True),
+            stop=lambda: flag.stop,
+            after_sample=port.flush,
+        )
+        if flag.stop and not emu.finished:
+            status = "stopped"
+    except HilError as exc:
+        status = f"error: {exc}"
+        _log.info(f"hil plant: {exc}")
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        release_realtime(rt_opts)
+        result = emu.result()
+        result.update(
+            {
+                "status": status,
+                "bus": port.stats(),
+                "bus_config": dataclasses.asdict(bus_cfg),
+                "profile": args.profile,
+                "mode": args.mode,
+                "realtime": rt.as_dict(),
+                "bus_timing": bool(args.bus_timing),
+                "machine": machine_info(),
+                "plant_faults": emu.fault_report(),
+                "actuated": [(k, i, d.hex()) for k, i, d in emu.actuated],
+                "first_seen": emu.first_seen,
+                "slips": emu.slips.as_dict() if emu.slips is not None else None,
+                "catch_up": args.catch_up,
+                "compile_s": warm,
+            }
+        )
+        if log_path is not None:
+            result["log"] = str(log_path)
+            result["log_frames"] = port.close_log()
+        write_npz(out / "plant.npz", emu.arrays())
+        write_json(out / "plant.json", result)
+        port.close()
+    return 0 if status in ("done", "stopped") else 1

@@ -1,0 +1,127 @@
+"""``hil campaign``: the fault campaign (a matrix of injected faults, judged; campaign.json)."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+from typing import Any
+
+from hil.cli.options import prepare_out
+from hil.cli.scenario import scenario_from_args
+from hil.core.errors import HilError
+from hil.faults.spec import role_ids
+from hil.orchestration.campaign import (
+    BY_NAME,
+    ONSET_S,
+    SCENARIOS,
+    SKIP,
+    Reference,
+    _reference,
+    _wall_offset,
+    campaign_ok,
+    evaluate,
+    format_table,
+    scenario_spec,
+    skipped_row,
+)
+from hil.orchestration.launch import run_one
+from hil.wire.codec import Codec
+from hil.wire.profile import load_profile
+from plant_emulator.errors import ParameterError
+
+_log = logging.getLogger(__name__)
+
+
+def add_campaign_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", default="ofdesc", help="algorithm in the loop (default ofdesc)")
+    p.add_argument(
+        "--only",
+        default=None,
+        help=f"comma-separated subset of: {', '.join(s.name for s in SCENARIOS)} (lockstep "
+        "always runs the baseline too: it is the reference of the verdicts)",
+    )
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from hil.bus.config import bus_config_from_args, free_udp_port
+
+    mode = args.mode
+    args.log_format = "log"
+    scenario, _ = scenario_from_args(args)
+    out = prepare_out(args.out)
+    ids = role_ids(Codec(load_profile(args.profile)))
+    chosen = list(SCENARIOS)
+    if args.only:
+        names = {n.strip() for n in args.only.split(",")}
+        unknown = names - set(BY_NAME)
+        if unknown:
+            raise ParameterError(f"unknown scenario(s) {sorted(unknown)}")
+        if mode == "lockstep" and "baseline" not in names:
+            _log.info("hil campaign: lockstep runs the baseline too: the reference of the verdicts")
+            names.add("baseline")
+        chosen = [s for s in SCENARIOS if s.name in names]
+    for sc in chosen:  # every spec expands for this profile before anything runs
+        scenario_spec(sc, mode, ids, ONSET_S)
+    bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
+    _log.info(f"hil campaign: {len(chosen)} scenarios, {mode}, profile {args.profile}")
+    rows = []
+    reference: Reference | None = None
+    t1_s: float | None = None
+    for i, sc in enumerate(chosen):
+        _log.info(f"[{i + 1}/{len(chosen)}] {sc.name}: {sc.describe(mode)}")
+        if mode == "lockstep" and sc.lockstep.outcome == SKIP:
+            rows.append(skipped_row(sc, mode))
+            _log.info("    -> skip (realtime only)")
+            continue
+        spec = scenario_spec(sc, mode, ids, t1_s)
+        a = copy.copy(args)
+        a.faults = spec or None
+        a.kill_controller_at = sc.kill_controller_at
+        a.restart_controller_at = sc.restart_controller_at
+        a.kill_plant_at = sc.kill_plant_at
+        error = None
+        sub = out / sc.name / args.controller.upper()
+        try:
+            sub = run_one(args.controller, a, bus_cfg, scenario, out / sc.name)
+        except HilError as exc:  # a failed run is a failed row, not a failed campaign
+            error = str(exc)
+            _log.info(f"    run failed: {exc}")
+        row = evaluate(sc, sub, scenario, scenario.period_s, mode, reference, spec, error)
+        rows.append(row)
+        if mode == "lockstep" and sc.name == "baseline":
+            reference = _reference(sub, row)
+            t1_s = _wall_offset(sub, ONSET_S, scenario.period_s)
+            if reference is None:
+                _log.info("    the lockstep baseline failed: no reference for the recovered rows")
+        _log.info(
+            f"    -> {row['verdict']}: detected {row['detected']}, "
+            f"safe {row['safe_state_reached']} in {row['safe_state_time_ms']} ms, "
+            f"invalid actuations {row['actuated_invalid_frames']}"
+            + (f"; {'; '.join(row['reasons'])}" if row["reasons"] else "")
+        )
+    (out / "campaign.json").write_text(json.dumps(rows, indent=2, default=str) + "\n")
+    table = format_table(rows)
+    header = f"hil campaign: {mode}, profile {args.profile}, {scenario.duration_s:g} s per scenario"
+    (out / "campaign.txt").write_text(header + "\n" + table + "\n")
+    print(header)
+    print(table)
+    _log.info(f"wrote {out / 'campaign.json'}")
+    return 0 if campaign_ok(rows) else 1
+
+
+def add_parser(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        name,
+        help=help,
+        description="Run the closed loop once per fault scenario (frame loss, corruption, "
+        "repeated and out-of-order counters, delays, sensor faults, process kills), in real time "
+        "or lockstep, and judge each on detection, safe state within its timeout, no actuation "
+        "of invalid frames, and physical limits. Writes DIR/campaign.json and campaign.txt.",
+    )
+    add_scenario_options(p, many_controllers=False)
+    add_run_options(p)
+    add_campaign_options(p)
+    p.set_defaults(func=cmd_campaign, duration_s=4.0, out="out/campaign")
+    return p

@@ -1,0 +1,142 @@
+"""``hil jitter``: the timing benchmark of the real-time loop, against its floor measured in the same run."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+from typing import Any
+
+import numpy as np
+
+from hil.analysis.plots import plot_timing
+from hil.analysis.timing import bus_section, timing_section
+from hil.bus.config import bus_config_from_args
+from hil.cli.options import prepare_out
+from hil.cli.scenario import scenario_from_args
+from hil.orchestration.jitter import (
+    FIGURES,
+    _per_sample,
+    against_floor,
+    combine_floors,
+    format_table,
+)
+from hil.orchestration.launch import run_one
+from hil.orchestration.results import load_run
+
+_log = logging.getLogger(__name__)
+
+
+def add_jitter_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", default="ofdesc", help="algorithm in the loop (default ofdesc)")
+    p.add_argument(
+        "--bus-timing-runs",
+        "--wire-model",  # the old spelling, still accepted
+        dest="bus_timing_runs",
+        choices=("off", "on", "both"),
+        default="off",
+        help="the bus-timing model (frames delivered after their transmission time at the bitrate): off (default), on, or both runs one after the other",
+    )
+    p.add_argument(
+        "--floor-duration-s",
+        type=float,
+        default=10.0,
+        help="length of the floor measurement before the loop (default 10; 0: skip it)",
+    )
+
+
+def cmd_jitter(args: argparse.Namespace) -> int:
+    from hil.bus.config import free_udp_port
+    from hil.rt.floor import measure_floor
+    from hil.rt.settings import options_from_args, parse_cpus
+
+    args.mode = "realtime"
+    args.log_format = "log"
+    scenario, _ = scenario_from_args(args)
+    out = prepare_out(args.out)
+    bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.bus_timing_runs]
+    floor: dict[str, Any] | None = None
+    floors: list[dict[str, Any]] = []
+
+    def measure(when: str) -> None:
+        _log.info(
+            f"hil jitter: floor {when} the loop: minimal ping-pong over {bus_cfg.describe()} at "
+            f"{scenario.rate_hz:g} Hz for {args.floor_duration_s:g} s"
+        )
+        f = measure_floor(
+            bus_cfg,
+            rate_hz=scenario.rate_hz,
+            duration_s=args.floor_duration_s,
+            rt=options_from_args(args),
+            echo_cpus=parse_cpus(args.controller_cpus) or None,
+            sender_cpus=parse_cpus(args.plant_cpus) or None,
+        )
+        fr = f["round_trip_us"]
+        _log.info(
+            f"hil jitter: floor {when}: round trip p50 {fr['p50']:.0f} us, p99 {fr['p99']:.0f} us, "
+            f"missed {f['missed_samples']} of {f['samples']}"
+        )
+        f["when"] = when
+        floors.append(f)
+
+    if args.floor_duration_s > 0:
+        measure("before")
+    runs: dict[str, dict[str, Any]] = {}
+    arrays: dict[str, dict[str, np.ndarray]] = {}
+    for wire in modes:
+        label = "bus_timing_on" if wire else "bus_timing_off"
+        a = copy.copy(args)
+        a.bus_timing = wire
+        _log.info(
+            f"hil jitter: {args.controller.upper()} {scenario.rate_hz:g} Hz for {scenario.duration_s:g} s, "
+            f"bus-timing model {'on' if wire else 'off'}, bus {bus_cfg.describe()}"
+        )
+        sub = run_one(args.controller, a, bus_cfg, scenario, out / label)
+        _, pres, cres, plant, ctrl = load_run(sub, args.controller, scenario)
+        t = timing_section(plant, ctrl, pres, scenario, cres)
+        b = bus_section(bus_cfg, pres, cres, scenario)
+        t["bus_load_pct"] = b["load_pct"]
+        t["bus"] = b
+        t["settings"] = {
+            "interface": bus_cfg.interface,
+            "channel": bus_cfg.channel,
+            "bitrate": bus_cfg.bitrate,
+            "rate_hz": scenario.rate_hz,
+            "duration_s": scenario.duration_s,
+            "controller": args.controller,
+            "bus_timing": wire,
+            "realtime_plant": pres.get("realtime"),
+            "realtime_controller": cres.get("realtime"),
+            "machine": pres.get("machine"),
+        }
+        runs[label] = t
+        arrays[label] = _per_sample(plant, ctrl, scenario.rate_hz)
+    if args.floor_duration_s > 0:
+        measure("after")
+        floor = combine_floors(floors)
+        for t in runs.values():
+            t["against_floor"] = against_floor(t, floor)
+    doc = {**next(iter(runs.values())), "floor": floor, "runs": runs}
+    (out / "timing.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    plot_timing(runs, arrays, out / "timing.png", FIGURES)
+    print(format_table(runs, floor))
+    _log.info(f"wrote {out / 'timing.json'}, {out / 'timing.png'}, {out / 'timing_timeline.png'}")
+    return 0
+
+
+def add_parser(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        name,
+        help=help,
+        description="Run emulator and controller in real time (as hil run does) and report the "
+        "sample period error, latencies, compute times, missed and late samples and the bus "
+        "load, with the bus-timing model off and on, against the floor measured in the same run. "
+        "Writes timing.json, timing.png and timing_timeline.png.",
+    )
+    add_scenario_options(p, many_controllers=False, default_rig="realistic")
+    add_run_options(p)
+    add_jitter_options(p)
+    p.set_defaults(func=cmd_jitter, duration_s=60.0, out="out/jitter")
+    return p

@@ -1,0 +1,68 @@
+"""Command-line options shared by several sub-commands (controllers, output, faults, bus timing)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from controller.controllers import CONTROLLER_NAMES
+from plant_emulator.errors import ParameterError
+
+
+def parse_controllers(spec: str) -> list[str]:
+    """'all' or a comma-separated list, validated, in the paper's order."""
+    if spec.strip().lower() == "all":
+        return list(CONTROLLER_NAMES)
+    names = [s.strip().lower() for s in spec.split(",") if s.strip()]
+    bad = [n for n in names if n not in CONTROLLER_NAMES]
+    if bad or not names:
+        raise ParameterError(
+            f"unknown controller(s) {bad or spec!r}; choose from {', '.join(CONTROLLER_NAMES)} or 'all'"
+        )
+    return [n for n in CONTROLLER_NAMES if n in names]
+
+
+def prepare_out(path: str) -> Path:
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ParameterError(f"cannot create output directory {out}: {exc}") from exc
+    return out
+
+
+def add_fault_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--faults",
+        default=None,
+        metavar="SPEC",
+        help="inject faults: rules 'kind:key=value,...' separated by ';' or @file "
+        "(see hil.faults.spec: drop, delay, duplicate, reorder, corrupt, "
+        "sensor_freeze, sensor_noise, sensor_spike, sensor_dropout, "
+        "sensor_quantise, spool_stuck, prv_slow)",
+    )
+    p.add_argument(
+        "--fault-seed", type=int, default=1, help="seed of the fault generator (default 1)"
+    )
+
+
+def add_bus_timing_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--bus-timing",
+        "--wire-time",  # the old spelling, still accepted
+        dest="bus_timing",
+        action="store_true",
+        help="delay every received frame by its transmission time at the bus bitrate "
+        "(exact stuffed bits) and the wait behind a frame in flight",
+    )
+
+
+def add_nominal_plant_option(p: Any) -> None:
+    p.add_argument(
+        "--nominal-plant",
+        default="paper",
+        metavar="FILE",
+        help="the controller's nominal plant model (its observer's and law's): 'paper' "
+        "(Table 1, default) or a TOML file; valve dynamics come from --rig when it is given",
+    )

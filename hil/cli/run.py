@@ -1,0 +1,162 @@
+"""``hil run``: for each controller, the two node processes on one bus; reports like ``hil sim``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from typing import Any
+
+from hil.analysis.timing import host_warning
+from hil.bus.config import (
+    add_bus_options,
+    bus_config_from_args,
+)
+from hil.cli.options import add_bus_timing_option, add_fault_options
+from hil.cli.plant import add_catch_up_option
+from hil.cli.scenario import add_scenario_options, scenario_from_args
+from hil.core.rig import rig_settings
+from hil.nodes.plant import MODES
+from hil.orchestration.launch import raise_interrupted, run_one
+from hil.orchestration.results import load_run
+from hil.rt.settings import add_rt_options, add_wait_options
+
+_log = logging.getLogger(__name__)
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        default="realtime",
+        help="realtime (wall clock, like a rig; default) or lockstep (deterministic)",
+    )
+    p.add_argument(
+        "--profile",
+        default="default",
+        help="device profile: 'default', 'canopen' or a TOML path (default: default)",
+    )
+    p.add_argument(
+        "--log-format",
+        choices=("log", "blf", "asc"),
+        default="log",
+        help="bus log format: candump .log (default), BLF or ASC",
+    )
+    p.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    add_bus_timing_option(p)
+    add_fault_options(p)
+    g = p.add_argument_group("process faults (scenario seconds; realtime)")
+    g.add_argument(
+        "--kill-controller-at", type=float, default=None, help="SIGKILL the controller at this time"
+    )
+    g.add_argument(
+        "--restart-controller-at",
+        type=float,
+        default=None,
+        help="start a new controller at this time (it must re-arm)",
+    )
+    g.add_argument(
+        "--kill-plant-at", type=float, default=None, help="SIGKILL the emulator at this time"
+    )
+    add_catch_up_option(p)
+    add_wait_options(add_rt_options(p, pin=("--plant-cpus", "--controller-cpus")))  # both
+    add_bus_options(p)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from hil.analysis import plots
+    from hil.analysis.report import build_summary, format_table, write_summary, write_timeseries
+    from hil.analysis.timing import bus_section, format_bus, timing_section
+    from hil.bus.config import free_udp_port
+    from hil.cli.options import parse_controllers, prepare_out
+
+    scenario, _ = scenario_from_args(args)
+    names = parse_controllers(args.controllers)
+    out = prepare_out(args.out)
+    bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, raise_interrupted)  # SIGINT raises KeyboardInterrupt
+    _log.info(
+        f"hil run: {', '.join(n.upper() for n in names)}, {args.mode}, {scenario.rate_hz:g} Hz, "
+        f"{scenario.duration_s:g} s, profile {args.profile}; bus: {bus_cfg.describe()}"
+    )
+    results = []
+    extras: dict[str, Any] = {"controllers": {}}
+    t0 = time.perf_counter()
+    for i, name in enumerate(names):
+        _log.info(f"[{i + 1}/{len(names)}] {name.upper()}")
+        sub = run_one(name, args, bus_cfg, scenario, out)
+        result, pres, cres, plant, ctrl = load_run(sub, name, scenario)
+        results.append(result)
+        timing = timing_section(plant, ctrl, pres, scenario, cres)
+        warning = host_warning(result.controller, timing, args.mode)
+        if warning:
+            _log.warning(warning)
+        extras["controllers"][result.controller] = {
+            "bus": bus_section(bus_cfg, pres, cres, scenario),
+            "timing": timing,
+            "plant_counters": pres.get("counters", {}),
+            "controller_counters": cres.get("counters", {}),
+            "dir": str(sub),
+        }
+    summary = build_summary(
+        results,
+        {
+            "mode": args.mode,
+            "profile": args.profile,
+            "interface": bus_cfg.interface,
+            "channel": bus_cfg.channel,
+            "quantisation_profile": args.profile,
+            **rig_settings(args),
+        },
+    )
+    for name, extra in extras["controllers"].items():
+        summary["controllers"][name]["bus"] = extra["bus"]
+        summary["controllers"][name]["timing"] = extra["timing"]
+        summary["controllers"][name]["counters"] = {
+            "plant": extra["plant_counters"],
+            "controller": extra["controller_counters"],
+        }
+    first = next(iter(extras["controllers"].values()))
+    summary["bus"] = (
+        first["bus"]
+        if len(extras["controllers"]) == 1
+        else {
+            **first["bus"],
+            "per_controller": {n: e["bus"] for n, e in extras["controllers"].items()},
+        }
+    )
+    summary["timing"] = (
+        first["timing"]
+        if len(extras["controllers"]) == 1
+        else {
+            **first["timing"],
+            "per_controller": {n: e["timing"] for n, e in extras["controllers"].items()},
+        }
+    )
+    write_summary(out / "summary.json", summary)
+    write_timeseries(out, results)
+    if not args.no_plots:
+        plots.write_all(results, summary, out)
+    print(format_table(summary))
+    print(format_bus(summary))
+    _log.info(f"wrote {out / 'summary.json'} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def add_parser(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        name,
+        help=help,
+        description="Start the controller, then the plant emulator, on one bus (default: "
+        "socketcan vcan0 where it exists, else hil_local on a channel of this run's own), run "
+        "the scenario for each controller, stop both, and report like hil sim plus bus and "
+        "timing figures. Writes summary.json, the bus log (candump .log), time series and plots.",
+    )
+    add_scenario_options(p, default_rig="realistic")
+    add_run_options(p)
+    p.set_defaults(func=cmd_run)
+    return p

@@ -1,0 +1,634 @@
+"""The controller node: wakes on each position frame, answers it with a command frame.
+
+:class:`ControllerNode` is the participant (no I/O): position frames in, command and status
+frames out. It knows nothing about what is on the other side of the bus: the emulator or a rig
+look the same, described by the DBC and profile. :func:`run_controller` is its runner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controller.controllers import Controller
+from hil.core.errors import DecodeError, EncodeError
+from hil.nodes.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
+from hil.wire.canbits import frame_bits, frame_bits_many
+from hil.wire.codec import Codec
+from hil.wire.e2e import E2EStatus
+from hil.wire.frames import (
+    GroupAssembler,
+    Mode,
+    ValveCommand,
+    ValveState,
+    encode_command,
+)
+from hil.wire.types import Frame, sample_delta
+from plant_emulator.errors import InvalidInput, ParameterError
+
+CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
+#: Bit of each status value in the ``status_saturated`` mask (see the DBC's comment).
+SATURATION_BITS = {
+    "x3_estimate_mps2": 1,
+    "x4_estimate_mps3": 2,
+    "d1_estimate_mps2": 4,
+    "tracking_error_m": 8,
+    "velocity_estimate_mps": 8,
+}
+
+#: Columns of the controller's per-sample record, in order.
+RECORD_COLUMNS = (
+    "k",
+    "rx_ns",
+    "controller_compute_ns",
+    "y_meas_m",
+    "yd_m",
+    "u1_v",
+    "u2_v",
+    "x1_hat_m",
+    "x2_hat_mps",
+    "x3_hat_mps2",
+    "x4_hat_mps3",
+    "d1_hat_mps2",
+    "tx_ns",
+    "handling_ns",
+)
+_INT_COLUMNS = ("k", "rx_ns", "controller_compute_ns", "tx_ns", "handling_ns")
+#: Events kept in memory (a flapping fault must not grow the list without bound).
+MAX_EVENTS = 10_000
+
+
+class Recording:
+    """A preallocated ring of per-sample rows: constant memory however long the run.
+
+    ``capacity`` rows are kept; older ones are overwritten (``dropped`` counts them). Writing a
+    row is a few array stores; reading it back is one vectorised copy, no per-row Python.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ParameterError(f"recording capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self.table = np.full((capacity, len(RECORD_COLUMNS)), np.nan)
+        self.rows = 0  # rows ever written
+
+    @property
+    def dropped(self) -> int:
+        return max(0, self.rows - self.capacity)
+
+    def row(self) -> np.ndarray:
+        """The next row to fill (a view)."""
+        r = self.table[self.rows % self.capacity]
+        self.rows += 1
+        return r
+
+    def last(self) -> np.ndarray | None:
+        return None if self.rows == 0 else self.table[(self.rows - 1) % self.capacity]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n = min(self.rows, self.capacity)
+        start = self.rows % self.capacity if self.rows > self.capacity else 0
+        table = np.roll(self.table, -start, axis=0)[:n]
+        out = {name: table[:, i].copy() for i, name in enumerate(RECORD_COLUMNS)}
+        for name in _INT_COLUMNS:
+            col = np.nan_to_num(out[name], nan=0.0)
+            out[name] = col.astype(np.int64)
+        return out
+
+
+@dataclass(frozen=True)
+class ControllerSafety:
+    """The controller's supervision of its input and its own limits.
+
+    * no valid position for ``position_timeout_s`` -> FAULT: a safe command (u1 = 0, PRV at its
+      minimum, mode HOLD) is sent, and repeated every timeout while nothing arrives;
+    * a sensor that reports exactly the same position for ``freeze_samples`` samples while the
+      reference or the estimate says it moves faster than ``freeze_speed_mps`` is frozen: FAULT;
+    * a position further than ``max_innovation_m`` from the prediction is implausible: not used
+      (the controller coasts); ``implausible_to_fault`` of them in a row -> FAULT;
+    * the valve reporting FAULT (telemetry) -> FAULT, so that the valve gets its acknowledgement;
+    * leaving FAULT needs ``rearm_frames`` consecutive valid, plausible positions, answered with
+      HOLD commands; then the controller restarts from the measured position (ACTIVE);
+    * soft limits: no u1 that drives further out beyond ``stroke -+ soft_margin_m``.
+    """
+
+    position_timeout_s: float = 0.02
+    rearm_frames: int = 20
+    freeze_samples: int = 20
+    freeze_speed_mps: float = 1e-3
+    max_innovation_m: float = 2e-3
+    implausible_to_fault: int = 5
+    soft_margin_m: float = 0.005
+    trust: TrustPolicy = field(default_factory=TrustPolicy)
+
+    def __post_init__(self) -> None:
+        if not (
+            self.position_timeout_s > 0
+            and self.rearm_frames >= 1
+            and self.freeze_samples >= 2
+            and self.max_innovation_m > 0
+            and self.implausible_to_fault >= 1
+            and self.soft_margin_m >= 0
+        ):
+            raise ParameterError(f"bad controller safety settings: {self}")
+
+
+class ControllerNode:
+    """One controller on the bus: sample k in, the command answering k out."""
+
+    def __init__(
+        self,
+        controller: Controller,
+        codec: Codec,
+        period_s: float,
+        samples: int | None = None,
+        status_every: int = 10,
+        safety: ControllerSafety | None = None,
+        record_samples: int | None = None,
+    ) -> None:
+        self.controller = controller
+        self.codec = codec
+        self.period_s = period_s
+        self.samples = samples
+        self.status_every = max(0, status_every)
+        self.safety = safety or ControllerSafety()
+        p = controller.model
+        self.soft_min_m = p.stroke_min_m + self.safety.soft_margin_m
+        self.soft_max_m = p.stroke_max_m - self.safety.soft_margin_m
+        reach = controller.trajectory.max_abs_position_m
+        if reach > min(-self.soft_min_m, self.soft_max_m):
+            raise ParameterError(
+                f"the trajectory reaches {reach:.4f} m, beyond the soft limits "
+                f"[{self.soft_min_m:.4f}, {self.soft_max_m:.4f}] m of the stroke"
+            )
+        self.counters = Counters()
+        self.supervisor = StreamSupervisor(self.safety.trust)
+        self.log = RateLimitedLog("hil controller")
+        self._assembler = GroupAssembler(codec, "position")
+        # the SI range of every mapped status signal, to saturate instead of dropping a frame
+        self._status_limits: dict[str, tuple[float, float]] = {}
+        for m in codec.messages("status"):
+            for name, sig in m.fields.items():
+                lo = -math.inf if sig.minimum is None else sig.minimum * sig.si_per_unit
+                hi = math.inf if sig.maximum is None else sig.maximum * sig.si_per_unit
+                # the encodable range: the limit itself quantised inward by one step
+                step = abs(sig.scale) * sig.si_per_unit
+                self._status_limits[name] = (lo + 0.5 * step, hi - 0.5 * step)
+        order = ("u1_v", "u2_v", "mode")
+        self._command_encoders = []
+        for m in codec.messages("command"):
+            enc = codec.message_encoder(m.name)
+            self._command_encoders.append((enc, [order.index(f) for f in enc.field_names]))
+        self._position_names = {m.name for m in codec.messages("position")}
+        self.last_sample: int | None = None
+        self.k = -1  # unwrapped index of the last answered sample
+        self._last_frames: list[Frame] = []
+        self.state = "INIT"
+        self.fault_reason = ""
+        self.first_seen: dict[str, float] = {}  # scenario time each kind of event first happened
+        self.events: list[tuple[int, float, str]] = []  # (t_ns, scenario time, what)
+        self._good_in_fault = 0
+        self._last_valid_ns: int | None = None
+        self._last_safe_ns = 0
+        self._same_count = 0
+        self._last_y: float | None = None
+        self._prev_y: float | None = None
+        self._implausible = 0
+        self.valve_fault_seen = False
+        # one row per answered sample in a preallocated ring: constant memory (default: the whole
+        # run when its length is known, else the last 60 s)
+        capacity = record_samples or samples or round(60.0 / period_s)
+        self.recording = Recording(capacity)
+        self._post: tuple[int, int, int, int, float, float, float, float] | None = None
+        # samples answered: with any command, and with an ACTIVE one (the control law's)
+        self.answered = 0
+        self.answered_active = 0
+        self.answered_safe = 0
+
+    @property
+    def done(self) -> bool:
+        return self.samples is not None and self.k >= self.samples - 1
+
+    # ----------------------------------------------------------------- faults
+    def _reject(self, reason: str, detail: str) -> None:
+        self.counters.add(f"rejected_{reason}")
+        # a rejected frame is (at least) the sample after the last answered one
+        self.first_seen.setdefault(f"rejected_{reason}", (self.k + 1) * self.period_s)
+        self.log.event(f"rejected {reason}", detail)
+
+    def _fault(self, t_ns: int, reason: str) -> None:
+        self.first_seen.setdefault("fault", max(self.k, 0) * self.period_s)
+        if self.state != "FAULT":
+            self.counters.add("faults")
+            self._add_event(t_ns, self.k * self.period_s, f"FAULT: {reason}")
+            self.log.event(
+                "FAULT",
+                f"t={self.k * self.period_s:.3f} s: {reason}; safe command "
+                "(u1 = 0 V, PRV at minimum) until re-armed",
+            )
+        self.state = "FAULT"
+        self.fault_reason = reason
+        self._good_in_fault = 0
+
+    def _command(self, sample: int, u1: float, u2: float, mode: Mode) -> list[Frame]:
+        """The command frames (one per message of the command group; EncodeError as encode)."""
+        values = (u1, u2, float(mode))
+        return [enc.encode([values[i] for i in idx], sample) for enc, idx in self._command_encoders]
+
+    def _add_event(self, t_ns: int, t_s: float, what: str) -> None:
+        if len(self.events) < MAX_EVENTS:
+            self.events.append((t_ns, t_s, what))
+        else:
+            self.counters.add("events_not_kept")
+
+    def _safe_frames(self, sample: int) -> list[Frame]:
+        cmd = ValveCommand(sample % 65536, 0.0, self.controller.model.u2_min_v, Mode.HOLD)
+        return encode_command(self.codec, cmd)
+
+    def deadline_ns(self) -> int | None:
+        """When the position timeout expires next (None before the first valid position)."""
+        if self._last_valid_ns is None:
+            return None
+        base = (
+            self._last_valid_ns
+            if self.state != "FAULT"
+            else max(self._last_valid_ns, self._last_safe_ns)
+        )
+        return base + round(self.safety.position_timeout_s * 1e9)
+
+    def on_timeout(self, now_ns: int) -> list[Frame]:
+        """Called when no frame came: FAULT and the safe command once the position is overdue."""
+        deadline = self.deadline_ns()
+        if deadline is None or now_ns < deadline:
+            return []
+        if self.state != "FAULT":
+            self.supervisor.error(E2EStatus.NO_NEW_DATA, now_ns)
+            self.counters.add("position_timeouts")
+            self._fault(
+                now_ns, f"no valid position for {self.safety.position_timeout_s * 1e3:g} ms"
+            )
+        self._last_safe_ns = now_ns
+        self.counters.add("safe_commands_unsolicited")
+        return self._safe_frames((self.last_sample or 0) + 1)
+
+    def _telemetry(self, fields: dict[str, float], t_ns: int) -> None:
+        state = fields.get("valve_state")
+        if state is not None and int(state) == ValveState.FAULT:
+            if not self.valve_fault_seen:
+                self.counters.add("valve_fault_reports")
+            self.valve_fault_seen = True
+            if self.state == "ACTIVE":
+                self._fault(t_ns, "the valve reports FAULT: acknowledge and re-arm")
+        elif state is not None:
+            self.valve_fault_seen = False
+
+    # ----------------------------------------------------------------- frames in
+    def on_frame(self, frame: Frame, t_rx_ns: int) -> list[Frame]:
+        """A received frame -> the command frames to send now (maybe none).
+
+        Send them, then call :meth:`after_send` for the bookkeeping and the status frames."""
+        if self._post is not None:  # the caller did not call after_send: do it now
+            self.after_send()
+        try:
+            part = self.codec.decode(*frame)
+        except DecodeError as exc:
+            if exc.reason == "wrong_crc":
+                self.supervisor.error(E2EStatus.WRONG_CRC, t_rx_ns)
+            self._reject(exc.reason, str(exc))
+            return []
+        if part.group == "telemetry":
+            self._telemetry(part.fields, t_rx_ns)
+            return []
+        if part.message not in self._position_names:
+            return []  # other nodes' frames: not an input of the controller
+        if part.sample is not None and self.last_sample is not None:
+            d = sample_delta(part.sample, self.last_sample)
+            if (
+                d == 0
+                and part.alive is not None
+                and part.alive == self.supervisor.last_alive.get(part.message)
+            ):
+                self._reject("duplicate", f"{part.message} sample {part.sample} twice")
+                return []
+            if d < 0:
+                self._reject(
+                    "out_of_order", f"{part.message} sample {part.sample} after {self.last_sample}"
+                )
+                return []
+        status = self.supervisor.classify(part.message, part.alive, t_rx_ns)
+        if status not in (E2EStatus.OK, E2EStatus.INITIAL):
+            self.first_seen.setdefault(f"e2e_{status.name.lower()}", (self.k + 1) * self.period_s)
+        if not self.supervisor.usable(status):
+            self._reject(
+                f"e2e_{status.name.lower()}" if status not in USABLE else "untrusted",
+                f"{part.message} sample {part.sample}: "
+                f"{status.name}" + ("" if self.supervisor.trusted else " (not trusted yet)"),
+            )
+            return []
+        fields = self._assembler.add(part)
+        if fields is None or part.sample is None:
+            return []
+        status_code = fields.get("sensor_status", 0.0)
+        if status_code != 0.0:
+            if status_code != status_code:  # NaN: an unknown code
+                self._reject("out_of_range", "sensor status code unknown")
+            else:
+                self._reject("sensor_fault", f"sensor reports status {int(status_code)}")
+            return []
+        sample = part.sample
+        y_m = fields["position_m"]
+        if self.last_sample is not None:
+            d = sample_delta(sample, self.last_sample)
+            if d == 0:  # the emulator repeated a sample we answered: answer it again
+                self.counters.add("repeated_samples")
+                return list(self._last_frames)
+            if d > 1:
+                self.counters.add("skipped_samples", d - 1)
+            k = self.k + d
+        else:
+            d = 1
+            k = sample
+        if not self._plausible(y_m, d, k, t_rx_ns):
+            return []
+        self._last_valid_ns = t_rx_ns
+        if self.state == "FAULT":
+            return self._in_fault(k, sample, y_m, t_rx_ns)
+        if d > 1:
+            self.controller.coast(y_m, d - 1)
+        return self._answer(k, sample, y_m, t_rx_ns)
+
+    def _plausible(self, y: float, d: int, k: int, t_ns: int) -> bool:
+        """Freeze and jump checks of the sensor; False: do not use this sample."""
+        s = self.safety
+        if self._last_y is not None and y == self._last_y:
+            self._same_count += d
+        else:
+            self._same_count = 0
+        if (
+            self._same_count >= s.freeze_samples
+            and self.state != "FAULT"
+            and (
+                abs(self.controller.reference(k * self.period_s)[1]) > s.freeze_speed_mps
+                or abs(self.controller.velocity_estimate_mps) > s.freeze_speed_mps
+            )
+        ):
+            self.counters.add("sensor_freeze_detected")
+            self.first_seen.setdefault("sensor_freeze", k * self.period_s)
+            self._fault(
+                t_ns,
+                f"sensor frozen: {self._same_count + 1} identical positions while "
+                "the cylinder should move",
+            )
+        if self._last_y is not None and self._prev_y is not None and self.state == "ACTIVE":
+            predicted = self._last_y + (self._last_y - self._prev_y) * d
+            if abs(y - predicted) > s.max_innovation_m:
+                self._implausible += 1
+                self._reject(
+                    "implausible_position",
+                    f"position {y:.6f} m is {abs(y - predicted) * 1e3:.2f} mm off the prediction",
+                )
+                if self._implausible >= s.implausible_to_fault:
+                    self._fault(t_ns, f"{self._implausible} implausible positions in a row")
+                    self._prev_y, self._last_y = self._last_y, y
+                return False
+        self._implausible = 0
+        self._prev_y, self._last_y = self._last_y, y
+        return True
+
+    def _in_fault(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:
+        """FAULT: answer with the safe command; re-arm after enough good samples."""
+        self._good_in_fault += 1
+        if (
+            self._good_in_fault < self.safety.rearm_frames
+            or self._same_count > 0
+            or (self.valve_fault_seen and self._good_in_fault < 2 * self.safety.rearm_frames)
+        ):
+            self.last_sample, self.k = sample, k
+            frames = self._safe_frames(sample)
+            self._last_frames = frames
+            self.answered += 1  # answered, with the safe command
+            self.answered_safe += 1
+            self._post = (
+                k,
+                sample,
+                t_rx_ns,
+                0,
+                y,
+                k * self.period_s,
+                0.0,
+                self.controller.model.u2_min_v,
+            )
+            return frames
+        self.controller.reset()
+        self._add_event(
+            t_rx_ns, k * self.period_s, f"re-armed after {self._good_in_fault} good positions"
+        )
+        self.log.event(
+            "re-armed",
+            f"t={k * self.period_s:.3f} s after {self._good_in_fault} "
+            "good positions: controller restarted from the measured position",
+        )
+        self.counters.add("rearms")
+        self.state = "ACTIVE"
+        return self._answer(k, sample, y, t_rx_ns)
+
+    def _answer(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:
+        t = k * self.period_s
+        compute = 0
+        try:
+            start = time.perf_counter_ns()
+            u1, u2 = self.controller.step(t, y)
+            compute = time.perf_counter_ns() - start  # the control law alone
+            if (y >= self.soft_max_m and u1 > 0.0) or (y <= self.soft_min_m and u1 < 0.0):
+                self.counters.add("soft_limit_clamps")  # never drive further out of the stroke
+                u1 = 0.0
+            frames = self._command(sample, u1, u2, Mode.ACTIVE)
+            self.state = "ACTIVE"
+        except (InvalidInput, EncodeError) as exc:
+            self.counters.add(f"unusable_{type(exc).__name__}")
+            u1, u2 = 0.0, self.controller.model.u2_min_v
+            frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.HOLD))
+            self.state = "HOLD"
+        self.last_sample, self.k = sample, k
+        self._last_frames = frames
+        self.answered += 1
+        if self.state == "ACTIVE":
+            self.answered_active += 1
+        # bookkeeping waits until the command is on its way (after_send)
+        self._post = (k, sample, t_rx_ns, compute, y, t, u1, u2)
+        return frames
+
+    def after_send(self, t_tx_ns: int = 0) -> list[Frame]:
+        """Record the sample just answered and return its status frames (decimated).
+
+        Called once the command frames are sent, so none of this delays the answer.
+        """
+        post, self._post = self._post, None
+        if post is None:
+            return []
+        k, sample, t_rx_ns, compute, y, t, u1, u2 = post
+        row = self.recording.row()
+        row[0] = k
+        row[1] = t_rx_ns
+        row[2] = compute
+        row[3] = y
+        row[4] = self.controller.reference(t)[0]
+        row[5] = u1
+        row[6] = u2
+        z = self.controller.arrays[3]
+        if self.controller.observer is not None:
+            row[7:12] = z[0:5]
+        else:
+            row[7:12] = math.nan
+        row[12] = t_tx_ns
+        row[13] = t_tx_ns - t_rx_ns if t_tx_ns else 0
+        return self._status(k, sample)
+
+    def _status(self, k: int, sample: int) -> list[Frame]:
+        """Status frames (decimated): every value that leaves its signal's range is sent at the
+        limit and flagged (``status_saturated``: bit 0 x3, bit 1 x4, bit 2 d1, bit 3 tracking
+        error or velocity) and counted, never dropped."""
+        if self.status_every == 0 or k % self.status_every:
+            return []
+        est = self.controller.estimates()
+        values = {
+            "controller_state": CONTROLLER_STATE[self.state],
+            "tracking_error_m": self.controller.error_m,
+            "velocity_estimate_mps": est.get("x2_mps", 0.0),
+            "x3_estimate_mps2": est.get("x3_mps2", 0.0),
+            "x4_estimate_mps3": est.get("x4_mps3", 0.0),
+            "d1_estimate_mps2": est.get("d1_mps2", 0.0),
+        }
+        mask = 0
+        for name, bit in SATURATION_BITS.items():
+            lo, hi = self._status_limits.get(name, (-math.inf, math.inf))
+            v = values[name]
+            if not lo <= v <= hi:  # NaN too: sent as the lower limit, flagged
+                values[name] = lo if not v >= lo else hi
+                mask |= bit
+                self.counters.add(f"status_saturated_{name}")
+        values["status_saturated"] = mask
+        frames = []
+        for m in self.codec.messages("status"):
+            part = {key: v for key, v in values.items() if key in m.fields}
+            try:
+                frames.append(self.codec.encode_message(m.name, part, sample))
+            except EncodeError:
+                self.counters.add("status_out_of_range")
+        return frames
+
+    def result(self) -> dict[str, Any]:
+        return {
+            "answered": self.answered,  # every sample answered, whatever the command
+            "answered_active": self.answered_active,  # ... by the control law (mode ACTIVE)
+            "answered_safe": self.answered_safe,  # ... with the safe command, in FAULT
+            "repeated_samples": self.counters.get("repeated_samples"),  # answered again
+            "last_k": self.k,
+            "counters": dict(self.counters.counts),
+            "state": self.state,
+            "e2e": dict(self.supervisor.counts),
+            "events": self.events,
+            "fault_reason": self.fault_reason,
+            "recorded": min(self.recording.rows, self.recording.capacity),
+            "recording_dropped": self.recording.dropped,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded samples (the last ``capacity`` of them), one array per column."""
+        self.after_send()
+        out = self.recording.arrays()
+        order = np.argsort(out["k"], kind="stable")
+        return {name: col[order] for name, col in out.items()}
+
+
+Sender = Callable[[Frame], None]
+Receiver = Callable[[float], "Frame | None"]
+
+
+@dataclass
+class ControllerRunSettings:
+    idle_timeout_s: float = 10.0  # stop when no position frame came for this long (after start)
+    startup_timeout_s: float = 30.0  # ... or before the first one
+    # "block": blocking receives; "hybrid": poll from spin_s before the next position frame is
+    # due (the last one's arrival + period) until spin_s after it, block otherwise; "spin"
+    wait: str = "block"
+    spin_s: float = 100e-6
+    period_s: float = 1e-3
+
+
+def run_controller(
+    node: ControllerNode,
+    send: Sender,
+    recv: Receiver,
+    settings: ControllerRunSettings,
+    stop: Callable[[], bool] = lambda: False,
+    now_ns: Callable[[], int] = time.monotonic_ns,
+    idle: Callable[[], None] | None = None,
+) -> str:
+    """Serve position frames until done, idle, or told to stop. Returns why it stopped.
+
+    Per frame: receive (blocking), decode and check, step, encode, send; then the bookkeeping
+    (record, status frames) and ``idle()`` (the bus's deferred statistics), after the command."""
+    last_rx = now_ns()
+    period_ns = round(settings.period_s * 1e9)
+    spin_ns = round(settings.spin_s * 1e9) if settings.wait == "hybrid" else 0
+    while not stop():
+        wait = 0.05
+        deadline = node.deadline_ns()
+        now = now_ns()
+        if deadline is not None:
+            wait = min(wait, max(0.0, (deadline - now) / 1e9))
+        if settings.wait == "spin":
+            wait = 0.0
+        elif spin_ns and node.answered:
+            due = last_rx + period_ns
+            if due - spin_ns <= now < due + spin_ns:
+                wait = 0.0
+            elif now < due - spin_ns:
+                wait = min(wait, (due - spin_ns - now) / 1e9)
+        f = recv(wait)
+        t = now_ns()
+        if f is None:
+            for c in node.on_timeout(t):
+                send(c)
+            limit = settings.idle_timeout_s if node.answered else settings.startup_timeout_s
+            if (t - last_rx) / 1e9 > limit:
+                return "idle"
+            continue
+        commands = node.on_frame(f, t)
+        if commands:
+            last_rx = t
+            t_tx = now_ns()  # handed to the bus now
+            for c in commands:
+                send(c)
+            for s in node.after_send(t_tx):
+                send(s)
+            if idle is not None:
+                idle()
+            if node.done:
+                return "done"
+    return "stopped"
+
+
+def warm_up(codec: Any = None, controller: Any = None) -> float:
+    """Compile (or load from numba's cache) every kernel the controller calls; seconds taken.
+
+    Run during start-up, so that nothing compiles inside the loop. ``codec`` and ``controller``
+    are exercised on throwaway copies: their state is not touched."""
+    t0 = time.perf_counter()
+    frame_bits(0x100, bytes(8))
+    frame_bits_many([(0x100, bytes(8), False)])
+    if controller is not None:
+        twin = type(controller)(controller.config, controller.trajectory, controller.period_s)
+        twin.step(0.0, 0.0)
+        twin.step(twin.period_s, 1e-6)
+        twin.coast(1e-6, 1)
+        twin.reference(0.0)
+    if codec is not None:
+        codec.warm_up()
+    return time.perf_counter() - t0

@@ -1,0 +1,831 @@
+"""The plant emulator: the rig's stand-in on the bus, and the time master.
+
+:class:`PlantEmulator` is the participant: it turns the plant state into sensor and telemetry
+frames, takes command frames, and advances the physics one sample at a time with the command
+schedule it received (zero-order hold, switching at the first integrator sub-step boundary after a
+command arrived). It does no I/O. :func:`run_plant` is the runner: it reads the bus, steps the
+emulator and writes the bus, either on the wall clock (``realtime``) or waiting for each answer
+(``lockstep``).
+
+Realtime loop, per sample k (deadline D_k on an absolute grid):
+
+1. wait for D_k in a blocking receive (frames that arrive meanwhile are taken: late answers);
+2. if the emulator itself woke late (it was descheduled: a host stall), the catch-up policy
+   applies; the default ``slip`` moves the grid by that lateness, so plant time pauses and
+   nothing is integrated with a stale command because the emulator was late (counted as slips);
+3. send the pre-encoded sensor frame of sample k, then telemetry;
+4. wait for the answer in a blocking receive until D_k + T; a frame's arrival time is its
+   receive time stamp (kernel or sender, python-can's ``Message.timestamp``) where the interface
+   gives one, so a frame that waited in the socket while the emulator was stalled still counts at
+   the time it arrived;
+5. integrate [t_k, t_k+1) in one compiled call per command segment (the answer switches in at the
+   sub-step boundary after its arrival), record, encode the sensor frame of k+1.
+
+Lateness of the controller or the bus (an answer that arrives after D_k + T) is a missed sample
+and feeds the valve watchdog: that is what a HIL test is for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hil.core.clock import NS, POLICIES, Clock, MonotonicClock, Schedule
+from hil.core.errors import DecodeError, EncodeError, PeerTimeout
+from hil.core.records import PlantRecorder
+from hil.core.scenario import Scenario
+from hil.faults.plant import PlantFaults
+from hil.nodes.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
+from hil.wire.canbits import frame_bits, frame_bits_many
+from hil.wire.codec import Codec
+from hil.wire.e2e import E2EStatus
+from hil.wire.frames import (
+    GroupAssembler,
+    Mode,
+    PositionSample,
+    ValveCommand,
+    ValveState,
+    command_from_fields,
+    encode_position,
+)
+from hil.wire.types import Frame, sample_delta
+from plant_emulator import kernels as plant_kernels
+from plant_emulator.errors import ParameterError
+from plant_emulator.hydraulics import params_array
+from plant_emulator.jit import direct
+from plant_emulator.model import N_POWER, POWER_INDEX
+from plant_emulator.params import PlantParams
+
+__all__ = ["Counters", "PlantEmulator", "PlantRunSettings", "ValveSafety", "run_plant"]
+
+MODES = ("realtime", "lockstep")
+
+
+@dataclass(frozen=True)
+class ValveSafety:
+    """The emulated valve electronics' supervision of the command stream (CiA 408 spirit).
+
+    * watchdog: no valid command for ``watchdog_samples`` samples -> FAULT: spool to its
+      fail-safe centre (u1 = 0) and the PRV to its minimum pressure.
+    * a command answering a sample more than ``max_command_age`` samples old is refused.
+    * FAULT is left only by an explicit re-arm: a valid HOLD or DISABLE command (the
+      acknowledgement), followed by valid commands until ``rearm_commands`` in a row arrived.
+    """
+
+    watchdog_samples: int = 10
+    max_command_age: int = 3
+    rearm_commands: int = 5
+    trust: TrustPolicy = field(default_factory=TrustPolicy)
+
+    def __post_init__(self) -> None:
+        if self.watchdog_samples < 1 or self.max_command_age < 0 or self.rearm_commands < 1:
+            raise ParameterError(f"bad valve safety settings: {self}")
+
+
+class PlantEmulator:
+    """Physics + sensor + valves of the rig, stepped one sample at a time."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: Codec,
+        telemetry_every: int = 10,
+        safety: ValveSafety | None = None,
+        faults: PlantFaults | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.safety = safety or ValveSafety()
+        self.faults = faults
+        self.codec = codec
+        self.model = scenario.model
+        self.params = scenario.plant
+        self.period_s = scenario.period_s
+        self.n = scenario.samples
+        self.telemetry_every = max(0, telemetry_every)
+        self.x = np.array(
+            self.model.initial_state(
+                self.params, scenario.initial_supply_pressure_pa, scenario.initial_position_m
+            ),
+            dtype=np.float64,
+        )
+        self.kinetic0 = 0.5 * self.params.mass_kg * float(self.x[1]) ** 2
+        self.energy = np.zeros(N_POWER)
+        self._pp = params_array(self.params)
+        self._interval = plant_kernels.advance_interval
+        self._interval2 = plant_kernels.advance_interval2
+        # the rig: per-command transport delays (sub-steps) and the sensor (scenario.rig)
+        self.rig = scenario.rig
+        self._q1, self._q2 = scenario.rig.delay_substeps(
+            self.period_s, scenario.integrator.substeps(self.period_s)
+        )
+        self._events: list[tuple[int, int, float]] = []  # (sub-step, channel, value) delayed
+        self._seg_bounds = np.zeros(8, dtype=np.int64)  # command segments of one interval
+        self._seg_u1 = np.zeros(8)
+        self._seg_u2 = np.zeros(8)
+        self.k = 0
+        self.safe_output = (0.0, self.params.u2_min_v)  # spool centred, PRV at minimum
+        self.applied: tuple[float, float] = self.safe_output  # what the valves do now (u1, u2)
+        self.applied_sample: int | None = None
+        self.valve_state = ValveState.DISABLED
+        self.counters = Counters()
+        self.supervisor = StreamSupervisor(self.safety.trust)
+        self.log = RateLimitedLog("hil plant")
+        self.events: list[tuple[float, str]] = []  # (scenario time, what): state changes, faults
+        self.first_seen: dict[
+            str, float
+        ] = {}  # scenario time each kind of rejection first happened
+        self.last_valid_k: int | None = None
+        self._rearm = 0  # consecutive valid commands since the acknowledgement, in FAULT
+        self._assembler = GroupAssembler(codec, "command")
+        self._first_command_message = codec.messages("command")[0].name
+        self._parts: dict[int, list[Frame]] = {}  # frames of a command being assembled
+        self._lagged: dict[float, np.ndarray] = {}
+        self.actuated: list[tuple[int, int, bytes]] = []  # (k, id, data) of frames acted upon
+        # sub-stepping of the current interval: commands switch at sub-step boundaries
+        self.n_sub = scenario.integrator.substeps(self.period_s)
+        self.h = self.period_s / self.n_sub
+        self._u = self.applied  # command in force at the start of the current interval
+        self._pending: list[tuple[int, tuple[float, float]]] = []  # (boundary, u) not yet in force
+        self.recorder = PlantRecorder(self.n, self.model, self.params)
+        self.answered = np.zeros(self.n, dtype=bool)  # a command answering k arrived in time
+        self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
+        self.sensor_tx_ns = np.zeros(self.n, dtype=np.int64)  # 0: never sent (skipped)
+        self.deadline_ns = np.zeros(self.n, dtype=np.int64)
+        self.compute_ns = np.zeros(self.n, dtype=np.int64)  # the compiled physics call
+        self.handling_ns = np.zeros(self.n, dtype=np.int64)  # finish_interval as a whole
+        self.switch_s = np.full(self.n, np.nan)
+        self.slips: Any = None  # the realtime loop's Slips, once it ran
+        self._sensor_sample: PositionSample | None = None  # what the last sensor frame carried
+        self.lockstep_rt_ns = 0.0  # lockstep: smoothed round trip, sets the retransmit timeout
+        # lockstep: sample counter -> answers still expected for its retransmissions (bounded)
+        self._expected_repeats: dict[int, int] = {}
+
+    # ----------------------------------------------------------------- frames out
+    @property
+    def finished(self) -> bool:
+        return self.k >= self.n
+
+    def sensor_frames(self) -> list[Frame]:
+        """The position frame(s) of sample k: the true position, through the DBC's resolution
+        (and through the sensor's injected faults, if any)."""
+        r = self.rig
+        y = float(self.x[0])
+        if r.sensor_noise_m or r.sensor_quantum_m:
+            y = float(
+                plant_kernels.sensor_reading(
+                    y, self.k, r.sensor_noise_m, r.sensor_quantum_m, r.sensor_seed
+                )
+            )
+        if self.faults is not None:
+            reported = self.faults.sensor(self.k * self.period_s, y)
+            if reported is None:
+                return []  # sensor dropout: nothing on the bus
+            y = reported
+        sample = PositionSample(self.k % 65536, y, 0)
+        try:
+            frames = encode_position(self.codec, sample)
+        except EncodeError:
+            # Beyond the sensor's range (e.g. pushed into an end stop by a fault): report a fault.
+            self.counters.add("sensor_out_of_range")
+            lo, hi = self.scenario.plant.stroke_min_m, self.scenario.plant.stroke_max_m
+            sample = PositionSample(self.k % 65536, min(max(y, lo), hi), 1)
+            frames = encode_position(self.codec, sample)
+        self._sensor_sample = sample
+        return frames
+
+    def retransmit_frames(self) -> list[Frame]:
+        """The sensor frame(s) of the current sample again: the same sample counter and value,
+        a fresh alive counter (a retransmission is a new transmission for E2E; a receiver that
+        already has the sample tells it from a duplicate by the counter and answers again)."""
+        if self._sensor_sample is None or self._sensor_sample.sample != self.k % 65536:
+            return self.sensor_frames()
+        return encode_position(self.codec, self._sensor_sample)
+
+    def telemetry_frames(self) -> list[Frame]:
+        """Decimated telemetry (pressures, motion, energy, status) of the current state."""
+        if self.telemetry_every == 0 or self.k % self.telemetry_every:
+            return []
+        u = self.applied
+        x = tuple(float(v) for v in self.x)
+        p1, p2, ps = self.model.pressures(x, u, self.params)
+        _, w = self.model.rhs(self.k * self.period_s, x, u, self.params)
+        values = {
+            "p1_pa": p1,
+            "p2_pa": p2,
+            "ps_pa": ps,
+            "valve_state": int(self.valve_state),
+            "velocity_mps": float(self.x[1]),
+            "supply_flow_m3ps": w[POWER_INDEX["supply_flow"]],
+            "power_drawn_w": w[POWER_INDEX["drawn"]],
+            "energy_drawn_j": float(self.energy[POWER_INDEX["drawn"]]),
+            "energy_throttle_j": float(
+                self.energy[POWER_INDEX["throttle_in"]] + self.energy[POWER_INDEX["throttle_out"]]
+            ),
+            "rejected_frames": min(self.rejected(), 65535),
+            "missed_samples": min(self.counters.get("missed_samples"), 65535),
+            "watchdog_trips": min(self.counters.get("watchdog_trips"), 65535),
+        }
+        frames = []
+        for m in self.codec.messages("telemetry"):
+            part = {k: v for k, v in values.items() if k in m.fields}
+            try:  # each message once, with its own fields (a shared field is in several)
+                frames.append(self.codec.encode_message(m.name, part))
+            except EncodeError:
+                self.counters.add("telemetry_out_of_range")  # monitoring only: skip the frame
+        return frames
+
+    def rejected(self) -> int:
+        return sum(v for k, v in self.counters.counts.items() if k.startswith("rejected_"))
+
+    # ----------------------------------------------------------------- frames in
+    def _event(self, what: str) -> None:
+        self.events.append((self.k * self.period_s, what))
+        self.log.event("event", f"t={self.k * self.period_s:.3f} s: {what}")
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.counters.add(f"rejected_{reason}")
+        self.first_seen.setdefault(f"rejected_{reason}", self.k * self.period_s)
+        self.log.event(f"rejected {reason}", detail)
+
+    def on_frame(self, frame: Frame, t_rel_s: float, can_answer: bool = True) -> None:
+        """A received frame, ``t_rel_s`` after the current sample's deadline.
+
+        Every frame is classified; only a valid, trusted, fresh command moves the valves. A
+        command counts as the answer to sample k only if ``can_answer``: it arrived after the
+        sensor frame of k went out (an unsolicited safe command a controller sends on its own
+        timeout may carry the number of a sample not sent yet: it acts, it answers nothing).
+        """
+        try:
+            part = self.codec.decode(*frame)
+        except DecodeError as exc:
+            if exc.reason == "wrong_crc":
+                self.supervisor.error(E2EStatus.WRONG_CRC)
+            self._reject(exc.reason, str(exc))
+            return
+        if part.group != "command":
+            if part.group == "position":  # somebody else sends the sensor's frames
+                self._reject("foreign_sensor_frame", f"{part.message} from another node")
+            return  # controller status and the like: not for the valves
+        first = part.message == self._first_command_message
+        if part.sample is not None and first and sample_delta(self.k % 65536, part.sample) > 0:
+            self.counters.add("late_commands")  # arrived after the period of its sample
+        if part.sample is not None and self.applied_sample is not None:
+            behind = sample_delta(self.applied_sample, part.sample)
+            if behind == 0 and self._expected_repeats.get(part.sample, 0) > 0:
+                # lockstep: the controller answered a retransmitted sample once more (the first
+                # answer was in flight): expected, not acted upon, not an anomaly
+                self._expected_repeats[part.sample] -= 1
+                self.counters.add("answers_to_retransmissions")
+                return
+            if behind >= 0:  # not newer than the command in force: obsolete, whatever its E2E
+                self._reject(
+                    "duplicate" if behind == 0 else "out_of_order",
+                    f"{part.message} for sample {part.sample}, {behind} behind the "
+                    f"command in force",
+                )
+                return
+        status = self.supervisor.classify(part.message, part.alive)
+        if status not in (E2EStatus.OK, E2EStatus.INITIAL):
+            self.first_seen.setdefault(f"e2e_{status.name.lower()}", self.k * self.period_s)
+        if not self.supervisor.usable(status):
+            self._reject(
+                f"e2e_{status.name.lower()}" if status not in USABLE else "untrusted",
+                f"{part.message} sample {part.sample}: {status.name}"
+                + ("" if self.supervisor.trusted else " (stream not trusted yet)"),
+            )
+            return
+        if part.sample is None:
+            return
+        self._parts.setdefault(part.sample, []).append(frame)
+        fields = self._assembler.add(part)
+        if fields is None:
+            return
+        frames = self._parts.pop(part.sample, [frame])
+        if len(self._parts) > 16:
+            self._parts.clear()
+        try:
+            cmd = command_from_fields(part.sample, fields)
+        except DecodeError as exc:
+            self._reject(exc.reason, str(exc))
+            return
+        current = self.k % 65536
+        age = sample_delta(current, cmd.sample)  # 0: answers this sample, > 0: late
+        if age < 0:
+            self._reject("future_sample", f"command for sample {cmd.sample} during {current}")
+            return
+        if age > self.safety.max_command_age:
+            self._reject("stale_command", f"command for sample {cmd.sample} is {age} samples old")
+            return
+        self.last_valid_k = self.k - age
+        self.applied_sample = cmd.sample
+        u = self._valve_output(cmd)
+        if u is None:
+            return
+        for f in frames:
+            self.actuated.append((self.k, f.arbitration_id, f.data))
+        # in force from the first sub-step boundary at or after its arrival (never in the past)
+        boundary = min(self.n_sub, math.ceil(max(t_rel_s, 0.0) / self.h - 1e-9))
+        self._pending.append((boundary, u))
+        if can_answer and age == 0 and self.k < self.n and t_rel_s <= self.period_s:
+            self.answered[self.k] = True
+            self.switch_s[self.k] = boundary * self.h
+
+    def _valve_output(self, cmd: ValveCommand) -> tuple[float, float] | None:
+        """The valve state machine for one valid command; the output it gives, or None."""
+        if self.valve_state == ValveState.FAULT:
+            if cmd.mode in (Mode.HOLD, Mode.DISABLE):
+                self._rearm += 1  # acknowledged: count valid commands from here
+            elif self._rearm:
+                self._rearm += 1
+            else:
+                self.counters.add("fault_commands_ignored")
+            if self._rearm < self.safety.rearm_commands:
+                return None  # still in FAULT: the output stays safe
+            self._event(f"re-armed after {self._rearm} valid commands")
+            self._rearm = 0
+        new = {
+            Mode.DISABLE: ValveState.DISABLED,
+            Mode.HOLD: ValveState.HOLD,
+            Mode.ACTIVE: ValveState.ACTIVE,
+        }[cmd.mode]
+        if new != self.valve_state:
+            self._event(f"valve {self.valve_state.name} -> {new.name}")
+            self.valve_state = new
+        if new == ValveState.ACTIVE:
+            return (cmd.u1_v, cmd.u2_v)
+        if new == ValveState.HOLD:
+            return (0.0, cmd.u2_v)  # spool centred, supply as commanded
+        return self.safe_output
+
+    def _watchdog(self) -> None:
+        """At the end of a sample: trip to FAULT when valid commands stopped."""
+        if self.valve_state in (ValveState.FAULT, ValveState.DISABLED) or self.last_valid_k is None:
+            return
+        # the valve's timer runs in plant time: samples the emulator skipped while it stalled
+        # count too (the cylinder moved on with the held command meanwhile)
+        silent = self.k - self.last_valid_k
+        if silent >= self.safety.watchdog_samples:
+            self.counters.add("watchdog_trips")
+            self.first_seen.setdefault("watchdog_trip", self.k * self.period_s)
+            self.supervisor.error(E2EStatus.NO_NEW_DATA)
+            self._event(
+                f"watchdog: no valid command for {silent} samples -> FAULT "
+                f"(u1 = 0 V, PRV at minimum)"
+            )
+            self.valve_state = ValveState.FAULT
+            self._rearm = 0
+            self._pending = []
+            self._events = []  # the valve's own fault reaction is immediate, never delayed
+            self._u = self.safe_output
+
+    def has_answer(self) -> bool:
+        return self.k < self.n and bool(self.answered[self.k])
+
+    # ----------------------------------------------------------------- physics
+    def _integrate(self, j0: int, j1: int, u: tuple[float, float]) -> None:
+        """Sub-steps j0..j1-1 of the current interval with the command u (compiled)."""
+        if j1 <= j0:
+            return
+        t0 = self.k * self.period_s
+        if self.faults is None:
+            plant_kernels.advance_substeps(
+                self.model.model_id, t0, j0, j1, self.x, u[0], u[1], self._pp, self.h, self.energy
+            )
+            return
+        for j in range(j0, j1):  # injected spool and PRV faults: the rare path, per sub-step
+            t = t0 + j * self.h
+            u1 = self.faults.spool(t, u[0])
+            tau = self.faults.prv_time_constant(t, self.params.prv_time_constant_s)
+            pp = self._pp if tau == self.params.prv_time_constant_s else self._lagged_params(tau)
+            plant_kernels.advance_substeps(
+                self.model.model_id, t0, j, j + 1, self.x, u1, u[1], pp, self.h, self.energy
+            )
+
+    def _lagged_params(self, tau: float) -> np.ndarray:
+        cached = self._lagged.get(tau)
+        if cached is None:
+            cached = params_array(dataclasses.replace(self.params, prv_time_constant_s=tau))
+            self._lagged[tau] = cached
+        return cached
+
+    def finish_interval(self) -> None:
+        """Integrate [t_k, t_k+1) with the commands received for it, record sample k, move on.
+
+        Each command is in force from its sub-step boundary (the first at or after its arrival);
+        the whole interval, its segments and its record are one compiled call. Commands that
+        arrived too late for this interval take effect at the start of the next one."""
+        start = time.perf_counter_ns()
+        k = self.k
+        if not self.answered[k]:
+            self.counters.add("missed_samples")
+        u = self._u
+        if self._q1 or self._q2:
+            self._delay_pending()
+        pending = self._pending
+        if self.faults is None and (
+            not pending or (len(pending) == 1 and pending[0][0] < self.n_sub)
+        ):  # the common case, no arrays to fill: at most one switch (the answer)
+            rec = self.recorder
+            j, new = pending[0] if pending else (self.n_sub, u)
+            t_kernel = time.perf_counter_ns()
+            self._interval2(
+                self.model.model_id,
+                k,
+                k * self.period_s,
+                self.n_sub,
+                self.x,
+                j,
+                u[0],
+                u[1],
+                new[0],
+                new[1],
+                self._pp,
+                self.h,
+                self.energy,
+                rec.t,
+                rec.states,
+                rec.u,
+            )
+            done = time.perf_counter_ns()
+            if self._interval2 is plant_kernels.advance_interval2:  # compiled now: its entry
+                self._interval2 = direct(plant_kernels.advance_interval2)
+            self._pending = []
+            self._u = self.applied = new
+            self.compute_ns[k] = done - t_kernel
+            self.handling_ns[k] = done - start
+            self.k += 1
+            self._watchdog()
+            return
+        bounds, u1s, u2s = self._seg_bounds, self._seg_u1, self._seg_u2
+        n_seg = 1
+        bounds[0] = 0
+        u1s[0], u2s[0] = u
+        if self._pending:
+            self._pending.sort(key=lambda p: p[0])
+            late = []
+            for boundary, new in self._pending:
+                if boundary >= self.n_sub:
+                    late.append((0, new))
+                    continue
+                if boundary > bounds[n_seg - 1]:
+                    if n_seg == len(bounds):  # more switches than segments: keep the last ones
+                        bounds[1:-1], u1s[1:-1], u2s[1:-1] = bounds[2:], u1s[2:], u2s[2:]
+                        n_seg -= 1
+                    bounds[n_seg] = boundary
+                    n_seg += 1
+                u1s[n_seg - 1], u2s[n_seg - 1] = new
+                u = new
+            self._pending = late
+        rec = self.recorder
+        t0 = k * self.period_s
+        if self.faults is None:
+            self._interval(
+                self.model.model_id,
+                k,
+                t0,
+                self.n_sub,
+                self.x,
+                bounds,
+                u1s,
+                u2s,
+                n_seg,
+                self._pp,
+                self.h,
+                self.energy,
+                rec.t,
+                rec.states,
+                rec.u,
+            )
+            if self._interval is plant_kernels.advance_interval:  # compiled now: its entry
+                self._interval = direct(plant_kernels.advance_interval)
+            self.compute_ns[k] = time.perf_counter_ns() - start
+        else:
+            rec.t[k] = t0
+            rec.states[k] = self.x
+            for seg in range(n_seg):
+                j1 = int(bounds[seg + 1]) if seg + 1 < n_seg else self.n_sub
+                self._integrate(int(bounds[seg]), j1, (float(u1s[seg]), float(u2s[seg])))
+            rec.u[k, 0], rec.u[k, 1] = u
+        self._u = u
+        self.applied = u
+        self.handling_ns[k] = time.perf_counter_ns() - start
+        if self.compute_ns[k] == 0:
+            self.compute_ns[k] = self.handling_ns[k]
+        self.k += 1
+        self._watchdog()
+
+    def _delay_pending(self) -> None:
+        """The rig's transport delays: each output that would be in force from a sub-step of
+        this interval (or the next) is so only q1 (u1) or q2 (u2) sub-steps later; the pending
+        list becomes the changes due in this interval, channel by channel."""
+        k0 = self.k * self.n_sub
+        for boundary, u in self._pending:
+            self._events.append((k0 + boundary + self._q1, 0, u[0]))
+            self._events.append((k0 + boundary + self._q2, 1, u[1]))
+        end = k0 + self.n_sub
+        due = sorted(e for e in self._events if e[0] < end)
+        self._events = [e for e in self._events if e[0] >= end]
+        current = list(self._u)
+        pending: list[tuple[int, tuple[float, float]]] = []
+        for at, channel, value in due:
+            current[channel] = value
+            boundary = max(at - k0, 0)
+            if pending and pending[-1][0] == boundary:
+                pending[-1] = (boundary, (current[0], current[1]))
+            else:
+                pending.append((boundary, (current[0], current[1])))
+        self._pending = pending
+
+    def skip_sample(self) -> None:
+        """The loop fell a whole period behind: sample k is never sent, its interval still is
+        integrated (physics does not skip), with the command in force."""
+        self.counters.add("skipped_samples")
+        self.finish_interval()
+
+    def advance(self, lockstep: bool = False) -> None:
+        """Integrate the whole interval at once (lockstep: the answer applies from t_k, as in
+        ``hil sim``)."""
+        if lockstep:
+            self._pending = [(0, u) for (_, u) in self._pending]
+        self.finish_interval()
+
+    # ----------------------------------------------------------------- results
+    def result(self) -> dict[str, Any]:
+        n = self.k
+        e = self.energy
+        return {
+            "samples": n,
+            "energy_j": {name: float(e[i]) for name, i in POWER_INDEX.items()},
+            "kinetic_change_j": 0.5 * self.params.mass_kg * float(self.x[1]) ** 2 - self.kinetic0,
+            "counters": dict(self.counters.counts),
+            "missed_samples": int(np.count_nonzero(~self.answered[:n])),
+            "e2e": dict(self.supervisor.counts),
+            "valve_state": self.valve_state.name,
+            "events": self.events,
+            "safety": {
+                "watchdog_samples": self.safety.watchdog_samples,
+                "max_command_age": self.safety.max_command_age,
+                "rearm_commands": self.safety.rearm_commands,
+                "ok_to_trust": self.safety.trust.ok_to_trust,
+            },
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n = self.k
+        out: dict[str, np.ndarray] = dict(self.recorder.columns(n))
+        out["sensor_tx_ns"] = self.sensor_tx_ns[:n]
+        out["deadline_ns"] = self.deadline_ns[:n]
+        out["cmd_rx_ns"] = self.cmd_rx_ns[:n]
+        out["plant_compute_ns"] = self.compute_ns[:n]
+        out["plant_handling_ns"] = self.handling_ns[:n]
+        out["switch_s"] = self.switch_s[:n]
+        out["answered"] = self.answered[:n]
+        return out
+
+    def fault_report(self) -> dict[str, Any]:
+        return (
+            {}
+            if self.faults is None
+            else {"injected": dict(self.faults.injected), "first_t_s": dict(self.faults.first_t)}
+        )
+
+
+Sender = Callable[[Frame], None]
+WAITS = ("block", "hybrid", "spin")
+#: A receive with a timeout (s): a frame and its arrival time (monotonic ns), or None.
+Receiver = Callable[[float], "tuple[Frame, int] | None"]
+
+
+@dataclass
+class PlantRunSettings:
+    mode: str = "lockstep"
+    # lockstep: resend the sample after max(this, 5 x the smoothed round trip) without an answer,
+    # and give up after lockstep_give_up_s without one
+    lockstep_timeout_s: float = 0.02
+    lockstep_give_up_s: float = 30.0
+    start_delay_s: float = 0.2  # realtime: first deadline this long after start
+    # realtime, when the emulator itself falls behind: "slip" its grid (default), or keep the
+    # strict wall clock and "skip" the missed samples (a sensor's fixed grid) or "burst" them
+    catch_up: str = "slip"
+    slip_threshold_s: float = 0.0  # lateness that counts as the emulator's own (0: period/4)
+    # realtime waits: "block" (blocking receives with a timeout), "hybrid" (blocking, but polling
+    # the last spin_s before the deadline and the first spin_s after the sensor frame), "spin"
+    wait: str = "block"
+    spin_s: float = 100e-6
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ParameterError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.wait not in WAITS:
+            raise ParameterError(f"wait must be one of {WAITS}, got {self.wait!r}")
+        if not self.spin_s >= 0.0:
+            raise ParameterError(f"spin_s must be >= 0, got {self.spin_s!r}")
+        if self.catch_up not in POLICIES:
+            raise ParameterError(f"catch_up must be one of {POLICIES}, got {self.catch_up!r}")
+
+
+def run_plant(
+    emu: PlantEmulator,
+    send: Sender,
+    recv: Receiver,
+    settings: PlantRunSettings,
+    clock: Clock | None = None,
+    on_sample: Callable[[int], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
+    stop: Callable[[], bool] = lambda: False,
+    after_sample: Callable[[], None] | None = None,
+) -> Schedule | None:
+    """The emulator's loop: read -> step -> write, until the scenario's samples are done or
+    ``stop()`` says so (checked once per sample).
+
+    ``on_start`` learns the time of sample 0 (monotonic ns) before the loop begins;
+    ``after_sample`` runs once per sample after the physics, in the idle time before the next
+    deadline (bookkeeping: bus statistics, the log). Returns the realtime schedule (slips,
+    overruns), None in lockstep."""
+    clock = clock or MonotonicClock()
+    period_ns = round(emu.period_s * NS)
+    lock = settings.mode == "lockstep"
+    start = clock.now_ns() + round(settings.start_delay_s * NS) * (not lock)
+    if on_start is not None:
+        on_start(start)
+    if lock:
+        while not emu.finished and not stop():
+            k = emu.k
+            frames = emu.sensor_frames()
+            t_tx = clock.now_ns()
+            emu.deadline_ns[k] = t_tx
+            emu.sensor_tx_ns[k] = t_tx
+            for f in frames:
+                send(f)
+            for f in emu.telemetry_frames():
+                send(f)
+            _wait_lockstep(emu, frames, send, recv, clock, t_tx, settings, stop)
+            if not emu.has_answer():
+                break  # told to stop while waiting
+            emu.advance(lockstep=True)
+            if after_sample is not None:
+                after_sample()
+            if on_sample is not None:
+                on_sample(k)
+        return None
+    sched = Schedule(
+        clock,
+        period_ns,
+        start,
+        policy=settings.catch_up,
+        slip_threshold_ns=round(settings.slip_threshold_s * NS),
+    )
+    frames = emu.sensor_frames()
+    spin_ns = round(settings.spin_s * NS)
+    if settings.wait == "spin":
+        spin_ns = 2 * period_ns
+    elif settings.wait == "block":
+        spin_ns = 0
+    while not emu.finished and not stop():
+        # 1. wait for the deadline, taking what arrives meanwhile (for the coming interval)
+        due = sched.deadline_ns(sched.index)
+        _receive_until(emu, recv, clock, due, None, due - spin_ns, due)
+        k, deadline = sched.arrive(clock.now_ns())
+        if k > emu.k:  # skip policy: whole periods lost; physics integrates through them
+            while emu.k < k and not emu.finished:
+                emu.deadline_ns[emu.k] = sched.deadline_ns(emu.k)
+                emu.skip_sample()
+            if emu.finished:
+                break
+            frames = emu.sensor_frames()
+        # 2. the sensor frame of sample k, then telemetry
+        emu.deadline_ns[k] = deadline
+        t_tx = clock.now_ns()
+        for f in frames:
+            send(f)
+        emu.sensor_tx_ns[k] = t_tx
+        for f in emu.telemetry_frames():
+            send(f)
+        # 3. its answer, until the next deadline
+        end = deadline + period_ns
+        _receive_until(emu, recv, clock, end, deadline, deadline, deadline + spin_ns)
+        if not emu.has_answer() and clock.now_ns() > end + sched.slip_threshold_ns:
+            # the emulator woke late: an answer may be waiting that arrived in time
+            while not emu.has_answer() and (got := recv(0.0)) is not None:
+                _take(emu, got, deadline)
+        # 4. the physics of [t_k, t_k+1), then the next sensor frame
+        emu.finish_interval()
+        frames = emu.sensor_frames() if not emu.finished else []
+        if after_sample is not None:
+            after_sample()
+        if on_sample is not None:
+            on_sample(k)
+    emu.counters.counts["overruns"] = sched.overruns
+    emu.slips = sched.slips
+    return sched
+
+
+def _take(emu: PlantEmulator, got: tuple[Frame, int], deadline_ns: int | None) -> None:
+    """One received frame into the emulator, at its arrival time relative to the interval."""
+    frame, t_rx = got
+    k = emu.k
+    if deadline_ns is None:  # between samples: in force from the next interval's start
+        emu.on_frame(frame, 0.0, can_answer=False)
+        return
+    sent = k < emu.n and emu.sensor_tx_ns[k] != 0 and t_rx >= emu.sensor_tx_ns[k]
+    emu.on_frame(frame, (t_rx - deadline_ns) / NS, can_answer=sent)
+    if emu.has_answer() and emu.cmd_rx_ns[k] == 0:
+        emu.cmd_rx_ns[k] = t_rx
+
+
+def _receive_until(
+    emu: PlantEmulator,
+    recv: Receiver,
+    clock: Clock,
+    end_ns: int,
+    deadline_ns: int | None,
+    spin_from_ns: int = 0,
+    spin_until_ns: int = 0,
+) -> None:
+    """Receives until ``end_ns`` (or, with ``deadline_ns``, until the answer is in): blocking
+    in the kernel, except inside [spin_from_ns, spin_until_ns), where it polls."""
+    while deadline_ns is None or not emu.has_answer():
+        now = clock.now_ns()
+        if now >= end_ns:
+            return
+        if spin_from_ns <= now < spin_until_ns:
+            got = recv(0.0)
+        else:
+            until = spin_from_ns if now < spin_from_ns < end_ns else end_ns
+            got = recv((until - now) / NS)
+        if got is not None:
+            _take(emu, got, deadline_ns)
+
+
+def _wait_lockstep(
+    emu: PlantEmulator,
+    frames: list[Frame],
+    send: Sender,
+    recv: Receiver,
+    clock: Clock,
+    t_sent_ns: int,
+    settings: PlantRunSettings,
+    stop: Callable[[], bool] = lambda: False,
+) -> None:
+    """Wait for the answer to the current sample; retransmit the sample (fresh alive counter)
+    after max(lockstep_timeout_s, 5 x the smoothed round trip) without one, until
+    lockstep_give_up_s. Frames that arrive meanwhile are taken as they come."""
+    k = emu.k
+    resend_ns = max(round(settings.lockstep_timeout_s * NS), round(5 * emu.lockstep_rt_ns))
+    give_up = t_sent_ns + round(settings.lockstep_give_up_s * NS)
+    resend_at = t_sent_ns + resend_ns
+    while not emu.has_answer() and not stop():
+        now = clock.now_ns()
+        if now >= give_up:
+            raise PeerTimeout(
+                f"no command answering sample {k} within {settings.lockstep_give_up_s:g} s "
+                f"({emu.counters.get('sensor_retransmissions')} retransmissions so far): is the "
+                "controller running on the same bus, profile and rate?"
+            )
+        if now >= resend_at:
+            emu.counters.add("sensor_retransmissions")
+            emu.first_seen.setdefault("sensor_retransmission", k * emu.period_s)
+            sample = k % 65536
+            repeats = emu._expected_repeats
+            # each message of the command group comes again once
+            repeats[sample] = repeats.get(sample, 0) + len(emu.codec.messages("command"))
+            while len(repeats) > 64:
+                del repeats[next(iter(repeats))]
+            for f in emu.retransmit_frames():
+                send(f)
+            resend_at = now + resend_ns
+            continue
+        got = recv(min(0.05, (min(resend_at, give_up) - now) / NS))
+        if got is not None:
+            frame, t_rx = got
+            emu.on_frame(frame, 0.0)
+            if emu.has_answer():
+                emu.cmd_rx_ns[k] = t_rx
+                rt = t_rx - t_sent_ns
+                emu.lockstep_rt_ns = (
+                    rt if not emu.lockstep_rt_ns else (0.9 * emu.lockstep_rt_ns + 0.1 * rt)
+                )
+
+
+def warm_up(codec: Any = None) -> float:
+    """Compile (or load from numba's cache) every kernel the emulator calls; seconds taken.
+
+    Run during start-up, so that nothing compiles inside the loop; ``codec`` is exercised
+    without changing its state."""
+    t0 = time.perf_counter()
+    p = params_array(PlantParams())
+    energy = np.zeros(plant_kernels.N_POWER)
+    for model in (plant_kernels.PHYSICAL_ID, plant_kernels.REDUCED_ID):
+        x = np.array([0.0, 0.0, 1.6e6, 3.4e6, 5e6][: 5 if model == 0 else 4])
+        plant_kernels.advance_substeps(model, 0.0, 0, 1, x, 0.1, 2.0, p, 1e-4, energy)
+    frame_bits(0x100, bytes(8))
+    frame_bits_many([(0x100, bytes(8), False)])
+    if codec is not None:
+        codec.warm_up()
+    return time.perf_counter() - t0

@@ -1,0 +1,152 @@
+"""Receive-side supervision: E2E classification per message, a trust policy per stream, and the
+rate-limited log lines that go with every rejection.
+
+Classification follows AUTOSAR E2E profile 1's check states (OK, OK_SOME_LOST, REPEATED,
+WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA; INITIAL for the first frame). A frame is *usable* when
+it is OK, OK_SOME_LOST or INITIAL and the stream is trusted. The trust policy: a stream starts
+trusted on its first good frame; after an error (wrong CRC, wrong sequence, a timeout) it is
+untrusted until ``ok_to_trust`` consecutive good frames arrived. REPEATED frames are dropped but do
+not break trust (a duplicate is not evidence of a broken sender).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import TextIO
+
+from hil.wire.e2e import COUNTER_MODULUS, E2EStatus
+from plant_emulator.errors import ParameterError
+
+USABLE = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL)
+
+
+@dataclass
+class Counters:
+    """Counted events, by name; every rejection has a reason and a count, never a crash."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, name: str, n: int = 1) -> None:
+        self.counts[name] = self.counts.get(name, 0) + n
+
+    def get(self, name: str) -> int:
+        return self.counts.get(name, 0)
+
+
+@dataclass(frozen=True)
+class TrustPolicy:
+    """When a stream is trusted (again)."""
+
+    ok_to_trust: int = 2  # consecutive good frames after an error
+    max_delta_counter: int = 2  # alive counter may jump by up to this (lost frames) and stay OK
+
+    def __post_init__(self) -> None:
+        if self.ok_to_trust < 1:
+            raise ParameterError("ok_to_trust must be >= 1")
+        if not 1 <= self.max_delta_counter < COUNTER_MODULUS:
+            raise ParameterError(f"max_delta_counter must be 1..{COUNTER_MODULUS - 1}")
+
+
+@dataclass
+class StreamSupervisor:
+    """E2E state of the frames of one logical stream (e.g. the commands), per message."""
+
+    policy: TrustPolicy = field(default_factory=TrustPolicy)
+    trusted: bool = False
+    ever_trusted: bool = False
+    good_in_row: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+    last_alive: dict[str, int] = field(default_factory=dict)
+    events: list[tuple[int, str]] = field(default_factory=list)  # (t_ns, what) of trust changes
+
+    def _count(self, status: E2EStatus) -> None:
+        key = status.name
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _distrust(self, t_ns: int, why: str) -> None:
+        if self.trusted:
+            self.events.append((t_ns, f"untrusted: {why}"))
+        self.trusted = False
+        self.good_in_row = 0
+
+    def error(self, status: E2EStatus, t_ns: int = 0) -> None:
+        """A frame failed before its counter could be read (wrong CRC), or a timeout."""
+        self._count(status)
+        self._distrust(t_ns, status.name)
+
+    def classify(self, message: str, alive: int | None, t_ns: int = 0) -> E2EStatus:
+        """Classify a frame that passed its CRC check; updates trust. Returns its status."""
+        if alive is None:
+            status = E2EStatus.OK  # no counter in this profile: the sample counter decides
+        else:
+            prev = self.last_alive.get(message)
+            if prev is None:
+                status = E2EStatus.INITIAL
+            else:
+                delta = (alive - prev) % COUNTER_MODULUS
+                if delta == 0:
+                    status = E2EStatus.REPEATED
+                elif delta == 1:
+                    status = E2EStatus.OK
+                elif delta <= self.policy.max_delta_counter:
+                    status = E2EStatus.OK_SOME_LOST
+                else:
+                    status = E2EStatus.WRONG_SEQUENCE
+            if status != E2EStatus.REPEATED:
+                self.last_alive[message] = alive  # resynchronise on the newest counter
+        self._count(status)
+        if status == E2EStatus.WRONG_SEQUENCE:
+            self._distrust(t_ns, status.name)
+        elif status in USABLE:
+            self.good_in_row += 1
+            need = 1 if not self.ever_trusted else self.policy.ok_to_trust
+            if not self.trusted and self.good_in_row >= need:
+                self.trusted = True
+                self.ever_trusted = True
+                self.events.append((t_ns, "trusted"))
+        return status
+
+    def usable(self, status: E2EStatus) -> bool:
+        return status in USABLE and self.trusted
+
+    def errors(self) -> int:
+        return sum(
+            v
+            for k, v in self.counts.items()
+            if k in ("REPEATED", "WRONG_SEQUENCE", "WRONG_CRC", "NO_NEW_DATA")
+        )
+
+
+class RateLimitedLog:
+    """One clear line per kind of event: the first occurrence in full, then at most one summary
+    line per ``interval_s`` with the count since. Never raises.
+
+    Lines go to ``stream`` if one is given, else to the ``hil.nodes`` logger at WARNING (so the
+    rate limit holds whatever ``--log-level`` lets through)."""
+
+    def __init__(self, prefix: str, stream: TextIO | None = None, interval_s: float = 1.0) -> None:
+        self.prefix = prefix
+        self.stream = stream
+        self.logger = logging.getLogger("hil.nodes")
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def event(self, kind: str, detail: str) -> None:
+        now = time.monotonic()
+        last = self._last.get(kind)
+        if last is not None and now - last < self.interval_s:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        more = self._suppressed.pop(kind, 0)
+        suffix = f" (+{more} more since the last report)" if more else ""
+        self._last[kind] = now
+        line = f"{self.prefix}: {kind}: {detail}{suffix}"
+        if self.stream is None:
+            self.logger.warning("%s", line)  # logging never raises into the caller
+            return
+        with contextlib.suppress(OSError, ValueError):  # a closed stream must not stop a loop
+            print(line, file=self.stream, flush=True)

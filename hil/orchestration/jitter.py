@@ -1,0 +1,145 @@
+"""``hil jitter``: the timing benchmark of the closed loop over a bus, against its floor.
+
+First the *floor* (:mod:`hil.rt.floor`): a minimal ping-pong between two processes over the same
+bus, at the same rate, with the same real-time settings, for ``--floor-duration-s``: what this
+host and transport can do at all (its host stalls included). Then the loop itself: emulator and
+controller in real time (the same processes as ``hil run``) for ``--duration-s``, with the
+bus-timing model off (default), on, or both. It reports per-cycle timing as percentiles, counts of
+missed and late samples and of the emulator's slips, the bus load, and the conditions of the
+measurement (interface, rate, real-time settings granted or refused, machine), and writes
+``timing.json`` with ``floor`` beside the loop's figures and ``against_floor``: the loop's excess
+over the floor (missed fraction ratio, round-trip p50/p99 differences) measured in the same run.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+FIGURES = (
+    ("period_error_us", "sample period error |dt - T|"),
+    ("lateness_us", "sensor frame lateness vs deadline"),
+    ("latency_us", "sensor -> command sent (controller)"),
+    ("round_trip_us", "sensor -> command received (emulator)"),
+    ("controller_compute_us", "controller compute (control law)"),
+    ("plant_compute_us", "emulator compute per sample"),
+)
+TABLE_FIGURES = (
+    *FIGURES,
+    ("controller_handling_us", "controller frame in -> command out"),
+    ("plant_handling_us", "emulator interval step (around compute)"),
+)
+
+
+def combine_floors(floors: list[dict[str, Any]]) -> dict[str, Any]:
+    """One floor from the measurements before and after the loop (the host drifts within
+    minutes): samples and misses summed, round-trip percentiles averaged; each kept in
+    ``parts``."""
+    first = floors[0]
+    rt_keys = [k for k, v in first["round_trip_us"].items() if isinstance(v, int | float)]
+    combined = {
+        k: float(
+            np.mean(
+                [f["round_trip_us"][k] for f in floors if f["round_trip_us"].get(k) is not None]
+            )
+        )
+        for k in rt_keys
+    }
+    return {
+        "interface": first["interface"],
+        "channel": first["channel"],
+        "rate_hz": first["rate_hz"],
+        "duration_s": float(sum(f["duration_s"] for f in floors)),
+        "samples": int(sum(f["samples"] for f in floors)),
+        "missed_samples": int(sum(f["missed_samples"] for f in floors)),
+        "round_trip_us": combined,
+        "wait_strategy": first.get("wait_strategy"),
+        "parts": floors,
+    }
+
+
+def against_floor(loop: dict[str, Any], floor: dict[str, Any]) -> dict[str, Any]:
+    """The loop's figures relative to the floor of the same run (see the module docstring)."""
+    lm = loop["missed_samples"] / max(loop["samples"], 1)
+    fm = floor["missed_samples"] / max(floor["samples"], 1)
+    lr, fr = loop["round_trip_us"], floor["round_trip_us"]
+    out: dict[str, Any] = {
+        "missed_fraction": lm,
+        "floor_missed_fraction": fm,
+        "missed_ratio": lm / fm if fm > 0 else None,
+        "round_trip_p50_excess_us": None,
+        "round_trip_p99_excess_us": None,
+    }
+    if lr.get("p50") is not None and fr.get("p50") is not None:
+        out["round_trip_p50_excess_us"] = lr["p50"] - fr["p50"]
+        out["round_trip_p99_excess_us"] = lr["p99"] - fr["p99"]
+    # the issue's acceptance figures, evaluated here so that every run says where it stands
+    out["missed_within_1.5x_floor_plus_0.05pp"] = lm <= 1.5 * fm + 0.0005
+    if out["round_trip_p50_excess_us"] is not None:
+        out["p50_within_floor_plus_40us"] = out["round_trip_p50_excess_us"] <= 40.0
+        out["p99_within_floor_plus_100us"] = out["round_trip_p99_excess_us"] <= 100.0
+    return out
+
+
+def format_table(runs: dict[str, dict[str, Any]], floor: dict[str, Any] | None = None) -> str:
+    lines = []
+    if floor is not None:
+        fr = floor["round_trip_us"]
+        lines.append(
+            f"floor ({floor['interface']}, {floor['duration_s']:g} s): {floor['samples']} periods, "
+            f"missed {floor['missed_samples']}, round trip p50 {fr['p50']:.1f} / p99 "
+            f"{fr['p99']:.1f} / max {fr['max']:.1f} us"
+        )
+    for label, t in runs.items():
+        sl = t.get("slips") or {}
+        lines.append(
+            f"{label}: {t['samples']} samples at {t['rate_hz']:g} Hz, missed {t['missed_samples']}, "
+            f"late {t['late_commands']}, skipped {t['skipped_samples']}, overruns {t['overruns']}, "
+            f"slips {sl.get('count', 0)} ({sl.get('total_ms', 0.0):.1f} ms, max "
+            f"{sl.get('max_ms', 0.0):.1f} ms), bus load {t['bus_load_pct']:.1f} %"
+        )
+        af = t.get("against_floor")
+        if af is not None:
+            p50 = af["round_trip_p50_excess_us"]
+            p99 = af["round_trip_p99_excess_us"]
+            lines.append(
+                f"  against the floor: missed {af['missed_fraction'] * 100:.2f} % vs "
+                f"{af['floor_missed_fraction'] * 100:.2f} %, round trip p50 "
+                f"{'-' if p50 is None else f'{p50:+.1f}'} us, p99 "
+                f"{'-' if p99 is None else f'{p99:+.1f}'} us"
+            )
+        lines.append(f"  {'figure (us)':<40}{'p50':>9}{'p90':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
+        for key, text in TABLE_FIGURES:
+            s = t[key]
+            cells = "".join(
+                f"{s[q]:>9.1f}" if s[q] is not None else f"{'-':>9}"
+                for q in ("p50", "p90", "p99", "p999", "max")
+            )
+            lines.append(f"  {text:<40}{cells}")
+    return "\n".join(lines)
+
+
+def _per_sample(
+    plant: dict[str, np.ndarray], ctrl: dict[str, np.ndarray], rate_hz: float
+) -> dict[str, np.ndarray]:
+    n = len(plant["t_s"])
+    tx = plant["sensor_tx_ns"].astype(float)
+    tx[tx == 0] = np.nan
+    rx = plant["cmd_rx_ns"].astype(float)
+    ans = plant["answered"].astype(bool)
+    k = ctrl["k"].astype(int)
+    ok = (k >= 0) & (k < n)
+    ctx = np.full(n, np.nan)
+    ctx[k[ok]] = np.where(ctrl["tx_ns"][ok] > 0, ctrl["tx_ns"][ok], np.nan)
+    comp = np.full(n, np.nan)
+    comp[k[ok]] = ctrl["controller_compute_ns"][ok]
+    return {
+        "period_error_us": np.abs(np.diff(tx) - 1e9 / rate_hz) / 1e3,
+        "lateness_us": (tx - plant["deadline_ns"]) / 1e3,
+        "latency_us": (ctx - tx) / 1e3,
+        "round_trip_us": np.where(ans & (rx > 0), rx - tx, np.nan) / 1e3,
+        "controller_compute_us": comp / 1e3,
+        "plant_compute_us": plant["plant_compute_ns"] / 1e3,
+        "answered": ans,
+    }

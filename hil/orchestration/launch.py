@@ -1,0 +1,252 @@
+"""Starting the two node processes for one controller (``hil run``, ``hil jitter``, ``hil campaign``).
+
+The controller first (ready when it prints its READY line), then the emulator (its first line is
+the monotonic time of sample 0); process faults at scenario instants; both stopped however the
+run ends (SIGINT/SIGTERM are held back while a child is forked, so none is ever left behind).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from hil.apps.controller import READY
+from hil.apps.plant import PLANT_T0
+from hil.bus.config import (
+    BusConfig,
+)
+from hil.core.errors import HilError
+from hil.core.rig import rig_args
+from hil.core.scenario import Scenario
+from hil.nodes.controller import (
+    ControllerSafety,
+)
+
+_log = logging.getLogger(__name__)
+
+
+class Interrupted(HilError):
+    """``hil run`` was told to stop (SIGINT or SIGTERM): children are stopped, nothing is left."""
+
+
+def raise_interrupted(signum: int, _frame: object) -> None:
+    raise Interrupted(f"stopped by {signal.Signals(signum).name}")
+
+
+def _spawn(
+    cmd: list[str], children: list[subprocess.Popen[str]], **kwargs: Any
+) -> subprocess.Popen[str]:
+    """Start a child with SIGINT/SIGTERM held back until it is in ``children``, so that an
+    interrupt can never arrive between fork and bookkeeping and leave a child behind."""
+    blocked = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+    try:  # the child must not inherit the blocked mask
+        proc = subprocess.Popen(
+            cmd,
+            text=True,
+            preexec_fn=lambda: signal.pthread_sigmask(signal.SIG_SETMASK, old),
+            **kwargs,
+        )
+        children.append(proc)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+    return proc
+
+
+def _terminate(proc: subprocess.Popen[Any] | None, grace_s: float = 5.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+def _python_args() -> list[str]:
+    return [sys.executable, "-m", "hil"]
+
+
+def run_one(
+    name: str,
+    args: argparse.Namespace,
+    bus_cfg: BusConfig,
+    scenario: Scenario,
+    out: Path,
+    extra_plant: Sequence[str] = (),
+) -> Path:
+    """Start controller and emulator for one controller; returns the directory they wrote."""
+    sub = out / name.upper()
+    sub.mkdir(parents=True, exist_ok=True)
+    for stale in ("plant.json", "plant.npz", "controller.json", "controller.npz"):
+        (sub / stale).unlink(missing_ok=True)
+    common = [
+        "--rate-hz",
+        f"{scenario.rate_hz!r}",
+        "--duration-s",
+        f"{scenario.duration_s!r}",
+        "--trajectory",
+        args.trajectory,
+        "--profile",
+        args.profile,
+        "--discretisation",
+        args.discretisation,
+        "--rt-priority",
+        str(args.rt_priority),
+        "--gc",
+        args.gc,
+        "--timer-slack-us",
+        f"{getattr(args, 'timer_slack_us', 1.0):g}",
+        *rig_args(args),
+        "--wait",
+        getattr(args, "wait", "block"),
+        "--spin-us",
+        f"{getattr(args, 'spin_us', 100.0):g}",
+        *bus_cfg.as_args(),
+    ]
+    if args.no_load_estimate:
+        common.append("--no-load-estimate")
+    if args.mlock:
+        common.append("--mlock")
+    if args.bus_timing:
+        common.append("--bus-timing")
+    if getattr(args, "faults", None):
+        common += ["--faults", args.faults, "--fault-seed", str(args.fault_seed)]
+    ctrl_cmd = [
+        *_python_args(),
+        "controller",
+        "--controller",
+        name,
+        "--out",
+        str(sub),
+        "--idle-timeout-s",
+        "5" if args.mode == "realtime" else "30",
+        "--position-timeout-s",
+        # lockstep is as slow as the machine makes it: the timeout then only guards a dead peer
+        str(ControllerSafety().position_timeout_s) if args.mode == "realtime" else "10",
+        *common,
+    ]
+    if args.controller_cpus:
+        ctrl_cmd += ["--cpus", args.controller_cpus]
+    plant_cmd = [
+        *_python_args(),
+        "plant",
+        "--mode",
+        args.mode,
+        "--out",
+        str(sub),
+        "--plant",
+        args.plant,
+        "--pump-flow-lpm",
+        str(args.pump_flow_lpm),
+        "--max-step-s",
+        str(args.max_step_s),
+        "--initial-supply-bar",
+        str(args.initial_supply_bar),
+        "--catch-up",
+        getattr(args, "catch_up", "slip"),
+        "--log",
+        str(sub / f"bus.{args.log_format}"),
+        *common,
+        *extra_plant,
+    ]
+    if args.no_disturbance:
+        plant_cmd.append("--no-disturbance")
+    if args.plant_cpus:
+        plant_cmd += ["--cpus", args.plant_cpus]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    ctrl = plant = None
+    spare: subprocess.Popen[str] | None = None
+    children: list[subprocess.Popen[str]] = []
+    kill_ctrl = getattr(args, "kill_controller_at", None)
+    restart_ctrl = getattr(args, "restart_controller_at", None)
+    kill_plant = getattr(args, "kill_plant_at", None)
+    try:
+        ctrl = _spawn(ctrl_cmd, children, stdout=subprocess.PIPE, env=env)
+        _wait_ready(ctrl, timeout_s=180.0)
+        if restart_ctrl is not None:  # started now, so that it is ready when it is needed
+            spare_cmd = [*ctrl_cmd, "--wait-for-go"]
+            spare_cmd[spare_cmd.index("--out") + 1] = str(sub / "restarted")
+            spare = _spawn(
+                spare_cmd, children, stdout=subprocess.PIPE, stdin=subprocess.PIPE, env=env
+            )
+            _wait_ready(spare, timeout_s=180.0)
+        plant = _spawn(plant_cmd, children, env=env, stdout=subprocess.PIPE)
+        t_start = _wait_t0(plant, timeout_s=180.0)
+        # lockstep is as slow as the machine: inside a software-emulated VM 0.5 s took a minute
+        slack = (
+            60.0 + 20.0 * scenario.duration_s
+            if args.mode == "realtime"
+            else 180.0 + 240.0 * scenario.duration_s
+        )
+        actions = sorted(
+            (t, what)
+            for t, what in (
+                (kill_ctrl, "kill_controller"),
+                (restart_ctrl, "restart"),
+                (kill_plant, "kill_plant"),
+            )
+            if t is not None
+        )
+        rc = None
+        for t_act, what in actions:
+            while plant.poll() is None and time.monotonic() < t_start + t_act:
+                time.sleep(0.001)  # a process fault at a wall-clock instant of the scenario
+            _log.info(f"hil run: process fault at t = {time.monotonic() - t_start:.3f} s: {what}")
+            if what == "kill_controller":
+                ctrl.kill()
+            elif what == "kill_plant":
+                plant.kill()
+            elif what == "restart" and spare is not None and spare.stdin is not None:
+                spare.stdin.write("go\n")
+                spare.stdin.flush()
+        try:
+            rc = plant.wait(slack)
+        except subprocess.TimeoutExpired:
+            raise HilError(f"the emulator did not finish within {slack:g} s") from None
+        for proc in (ctrl, spare):
+            if proc is not None:
+                try:
+                    proc.wait(15.0)
+                except subprocess.TimeoutExpired:
+                    _terminate(proc)
+        if rc != 0 and kill_plant is None:
+            raise HilError(f"the emulator failed (exit {rc}); see its messages above")
+    finally:
+        for proc in (plant, *children):  # the emulator first: it writes its results on SIGTERM
+            _terminate(proc)
+    return sub
+
+
+def _wait_t0(proc: subprocess.Popen[str], timeout_s: float) -> float:
+    """The emulator's sample-0 time (monotonic seconds), from its first line on stdout."""
+    deadline = time.monotonic() + timeout_s
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith(PLANT_T0):
+            return int(line.split()[1]) / 1e9
+        if not line and proc.poll() is not None:
+            raise HilError(f"the emulator exited before it started (exit {proc.returncode})")
+    raise HilError(f"the emulator did not start within {timeout_s:g} s")
+
+
+def _wait_ready(proc: subprocess.Popen[str], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.strip() == READY:
+            return
+        if not line and proc.poll() is not None:
+            raise HilError(f"the controller exited before it was ready (exit {proc.returncode})")
+    raise HilError(f"the controller was not ready within {timeout_s:g} s")
