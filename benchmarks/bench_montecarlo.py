@@ -11,7 +11,9 @@ speed-up from one to two local workers. Prints a table, writes JSON.
   and the steady-state throughput between the first and the last finished batch (from the part
   files' times), whose ratio is the speed-up without the fixed costs;
 * the host: load averages, and from /proc/stat the CPU share of everything else (busy time of
-  the host minus this benchmark's children) and the hypervisor's steal, per run.
+  the host minus this benchmark's children) and the hypervisor's steal, per run; and the CPU
+  seconds this command used per simulated run (independent of the others' load: it shows
+  what an executor costs on top of the simulations).
 
 Compare as ratios within one run (the machine is shared and noisy); with ``--repeats`` the
 runs are interleaved (1 worker, 2 workers, ...) and medians are quoted::
@@ -132,6 +134,7 @@ def main() -> int:
     p.add_argument(
         "--skip-embedded-scaling", action="store_true", help="only the Dask 1/2-worker runs"
     )
+    p.add_argument("--skip-headline", action="store_true", help="only the 1/2-worker runs")
     args = p.parse_args()
 
     warm = subprocess.run(
@@ -159,9 +162,10 @@ def main() -> int:
     try:
         for rep in range(args.repeats):
             print(f"repeat {rep + 1}/{args.repeats}", file=sys.stderr, flush=True)
-            head = run_cli([*common, "--variants", str(args.variants)], tmp / "headline")
-            runs["headline"].append(head)
-            print(f"  headline {head['wall_s']:.1f} s", file=sys.stderr, flush=True)
+            if not args.skip_headline:
+                head = run_cli([*common, "--variants", str(args.variants)], tmp / "headline")
+                runs["headline"].append(head)
+                print(f"  headline {head['wall_s']:.1f} s", file=sys.stderr, flush=True)
             sv = ["--variants", str(args.scaling_variants), "--no-plots"]
             order = [("dask1", ["--workers", "1"]), ("dask2", ["--workers", "2"])]
             if not args.skip_embedded_scaling:
@@ -230,17 +234,23 @@ def main() -> int:
     out.write_text(json.dumps(result, indent=2) + "\n")
 
     print(
-        f"{'run':<12} {'wall s':>8} {'study s':>8} {'runs/s':>8} {'steady/s':>9} {'others':>7} {'steal':>6}"
+        f"{'run':<12} {'wall s':>8} {'study s':>8} {'runs/s':>8} {'steady/s':>9} "
+        f"{'CPU s/run':>9} {'others':>7} {'steal':>6}"
     )
     for label, rs in runs.items():
         for r in rs:
             st = r["steady_runs_per_s"]
             print(
                 f"{label:<12} {r['wall_s']:>8.1f} {r['study_wall_s']:>8.1f} {r['runs_per_s']:>8.1f} "
-                f"{'-' if st is None else f'{st:.1f}':>9} {100 * r['host']['others_cpu_share']:>6.0f}% "
+                f"{'-' if st is None else f'{st:.1f}':>9} "
+                f"{r['cpu_s_this_command'] / max(r['runs'], 1):>9.3f} "
+                f"{100 * r['host']['others_cpu_share']:>6.0f}% "
                 f"{100 * r['host']['steal_share']:>5.0f}%"
             )
-    print(f"headline: {args.variants} OFDESC variants in {head_wall:.1f} s (target {TARGET_S:g} s)")
+    if head_wall is not None:
+        print(
+            f"headline: {args.variants} OFDESC variants in {head_wall:.1f} s (target {TARGET_S:g} s)"
+        )
     for kind, s in scaling.items():
         wall, steady = s["speedup_wall"], s["speedup_steady"]
         print(

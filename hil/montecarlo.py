@@ -1660,7 +1660,7 @@ def add_montecarlo_parser(sub: Any) -> argparse.ArgumentParser:
         "cluster; write results.parquet/.csv (one row per variant and controller), "
         "summary.json and figures. Rerunning into the same --out resumes.",
         epilog="--vary NAME=DIST:ARGS, DIST one of uniform:LO,HI loguniform:LO,HI "
-        "normal:sigma=S[,mean=M] lognormal:sigma=S[,median=M] fixed:V, values as -20%%, 0.5x or "
+        "normal:sigma=S[,mean=M] lognormal:sigma=S[,median=M] fixed:V, values as -20%, 0.5x or "
         "absolute SI numbers; NAME a PlantParams field (bulk_modulus_pa, "
         "disturbance.d1_amp_mps2, ...) or rig.* (rig.spool_bandwidth_hz, rig.spool_damping, "
         "rig.prv_time_constant_s, rig.command_delay_s, rig.u1_delay_samples, "
