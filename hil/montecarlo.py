@@ -922,13 +922,17 @@ class DaskExecutor(Executor):
             if workers is None or workers < 1:
                 raise ParameterError(f"--workers must be >= 1, got {workers!r}")
             self.kind = "dask-local"
-            self._cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
-                silence_logs=logging.ERROR,
-            )
+            import dask
+
+            # the workers' statistical profiler (a dashboard diagnostic) costs ~10 % CPU here
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                self._cluster = LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
+                    silence_logs=logging.ERROR,
+                )
             self._client = Client(self._cluster)
             self._client.wait_for_workers(workers, timeout=120)
             # our own worker processes share the terminal: Ctrl-C is the parent's to handle
