@@ -80,6 +80,8 @@ class Device:
         self.emcy_log: list[tuple[int, int]] = []  # (t_ns, code)
         self._out: list[Frame] = []  # frames a hook produced during the current call
         self._now = 0
+        self._sync_cob_id = 0x80
+        self._refresh_sync_cob_id()
 
     # ------------------------------------------------------------ helpers
     def _event(self, what: str) -> None:
@@ -92,7 +94,10 @@ class Device:
 
     @property
     def sync_cob_id(self) -> int:
-        return int(self.od.get(0x1005, 0)) & 0x7FF
+        return self._sync_cob_id
+
+    def _refresh_sync_cob_id(self) -> None:
+        self._sync_cob_id = int(self.od.get(0x1005, 0)) & 0x7FF
 
     def emcy(self, code: int, register: int, data: bytes = b"") -> None:
         """Send an EMCY (if 0x1014 is valid) and set the error register bits."""
@@ -139,6 +144,7 @@ class Device:
         self.pdo = PdoEngine(self.od)
         self.hb = HeartbeatConsumer()
         self._configure_consumer()
+        self._refresh_sync_cob_id()
         self._event("reset node" if node else "reset communication")
         self.state = NmtState.PRE_OPERATIONAL
         self._schedule_heartbeat(now_ns, changed=False)
@@ -272,7 +278,7 @@ class Device:
             out.append(heartbeat_frame(self.node_id, self.state))
             period = int(self.od.get(0x1017, 0)) * 1_000_000
             self.next_heartbeat_ns = nxt + period if nxt + period > now_ns else now_ns + period
-        if self.state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
+        if self.hb.last_ns and self.state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
             for node in self.hb.expired(now_ns):
                 self._heartbeat_lost(node, now_ns)
         if self.state == NmtState.OPERATIONAL:
@@ -280,20 +286,27 @@ class Device:
                 self.counters.add("rpdo_timeouts")
                 self._event(f"RPDO{n} deadline missed")
                 self.app_rpdo_timeout(n)
+            if self._out:
+                out += self._take_out()
+            if self.pdo.event_tpdos or self.pdo.dirty:
+                out += self.pdo.poll(now_ns)
+        if self._out:
             out += self._take_out()
-            out += self.pdo.poll(now_ns)
-        return out + self._take_out()
+        return out
 
     def next_deadline_ns(self) -> int | None:
         if not self.powered:
             return None
-        due = [self.next_heartbeat_ns]
-        if self.state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
-            due.append(self.hb.next_deadline_ns())
-        if self.state == NmtState.OPERATIONAL:
-            due.append(self.pdo.next_deadline_ns())
-        known = [d for d in due if d is not None]
-        return min(known) if known else None
+        best = self.next_heartbeat_ns
+        if self.hb.last_ns and self.state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
+            d = self.hb.next_deadline_ns()
+            if d is not None and (best is None or d < best):
+                best = d
+        if self.state == NmtState.OPERATIONAL and self.pdo.has_timers:
+            d = self.pdo.next_deadline_ns()
+            if d is not None and (best is None or d < best):
+                best = d
+        return best
 
     def _schedule_heartbeat(self, now_ns: int, changed: bool) -> None:
         period = int(self.od.get(0x1017, 0)) * 1_000_000
@@ -343,6 +356,8 @@ class Device:
             self.pdo.dirty = True
         elif index == 0x1016:
             self._configure_consumer()
+        elif index == 0x1005:
+            self._refresh_sync_cob_id()
         elif index == 0x1017:
             self._schedule_heartbeat(self._now, changed=True)
         self.app_changed(index, sub, value)

@@ -69,13 +69,32 @@ class DeviceDictionary:
         self.node_id = node_id
         self.object_dictionary = canopen.import_od(str(eds), node_id)
         self._values: dict[tuple[int, int], Value] = {}
+        # every entry by (index, sub): the hot path's lookups are one dict access
+        self._vars: dict[tuple[int, int], cod.ODVariable] = {
+            (v.index, v.subindex): v for v in self._all_entries()
+        }
         self.check: CheckHook | None = None
         self.changed: ChangedHook | None = None
         self.restore(0x0000, 0xFFFF)
 
     # ------------------------------------------------------------------ objects
+    def _all_entries(self) -> list[cod.ODVariable]:
+        out: list[cod.ODVariable] = []
+        for index in self.object_dictionary:
+            if not isinstance(index, int):
+                continue
+            obj = self.object_dictionary[index]
+            if isinstance(obj, cod.ODVariable):
+                out.append(obj)
+            else:
+                out.extend(v for v in obj.values() if isinstance(v, cod.ODVariable))
+        return out
+
     def entry(self, index: int, sub: int = 0) -> cod.ODVariable:
         """The EDS entry of index:sub; SdoAbortedError (0x06020000 / 0x06090011) if none."""
+        var = self._vars.get((index, sub))
+        if var is not None:
+            return var
         od = self.object_dictionary
         if index not in od:
             raise abort(Abort.NO_OBJECT)
@@ -91,24 +110,11 @@ class DeviceDictionary:
         return var
 
     def has(self, index: int, sub: int = 0) -> bool:
-        try:
-            self.entry(index, sub)
-        except SdoAbortedError:
-            return False
-        return True
+        return (index, sub) in self._vars
 
     def entries(self, lo: int, hi: int) -> list[cod.ODVariable]:
         """Every entry with lo <= index <= hi."""
-        out: list[cod.ODVariable] = []
-        for index in self.object_dictionary:
-            if not isinstance(index, int) or not lo <= index <= hi:
-                continue
-            obj = self.object_dictionary[index]
-            if isinstance(obj, cod.ODVariable):
-                out.append(obj)
-            else:
-                out.extend(v for v in obj.values() if isinstance(v, cod.ODVariable))
-        return out
+        return [v for v in self._all_entries() if lo <= v.index <= hi]
 
     def restore(self, lo: int, hi: int) -> None:
         """Every entry with lo <= index <= hi back to its EDS default (a reset)."""
@@ -126,6 +132,11 @@ class DeviceDictionary:
         except KeyError:
             self.entry(index, sub)  # raises the right abort for an unknown entry
             raise
+
+    @property
+    def values(self) -> dict[tuple[int, int], Value]:
+        """The values by (index, sub): read-only use by the PDO packing."""
+        return self._values
 
     def put(self, index: int, sub: int, value: Value) -> None:
         """Set index:sub (the application's write: no access check, no hooks)."""

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 
 from canopen import objectdictionary as cod
@@ -50,7 +51,8 @@ def valid_transmission(is_tx: bool, trans: int) -> bool:
 
 @dataclass(frozen=True)
 class PdoConfig:
-    """One PDO as its objects define it."""
+    """One PDO as its objects define it, with its packing compiled (a ``struct`` format over
+    the mapped objects' data types; pad bytes for dummy entries)."""
 
     is_tx: bool
     number: int
@@ -60,14 +62,34 @@ class PdoConfig:
     inhibit_100us: int
     event_timer_ms: int
     entries: tuple[MapEntry, ...]
-
-    @property
-    def length_bytes(self) -> int:
-        return sum(e.bits for e in self.entries) // 8
+    length_bytes: int = 0
+    layout: struct.Struct | None = None  # None: an entry no struct code describes
+    keys: tuple[tuple[int, int], ...] = ()  # (index, sub) of each packed value
 
     @property
     def synchronous(self) -> bool:
         return self.transmission <= 240
+
+
+def _layout(
+    d: DeviceDictionary, entries: tuple[MapEntry, ...]
+) -> tuple[struct.Struct | None, tuple[tuple[int, int], ...]]:
+    fmt = "<"
+    keys = []
+    for e in entries:
+        if e.index in DUMMY_TYPES and e.sub == 0:
+            fmt += f"{e.bits // 8}x"
+            continue
+        if not d.has(e.index, e.sub):
+            return None, ()
+        var = d.entry(e.index, e.sub)
+        st = None if var.data_type is None else var.STRUCT_TYPES.get(var.data_type)
+        code = getattr(st, "format", None)
+        if st is None or not isinstance(code, str) or len(code) != 2 or st.size * 8 != e.bits:
+            return None, ()
+        fmt += code[1]
+        keys.append((e.index, e.sub))
+    return struct.Struct(fmt), tuple(keys)
 
 
 def comm_index(is_tx: bool, number: int) -> int:
@@ -83,6 +105,7 @@ def read_config(d: DeviceDictionary, is_tx: bool, number: int) -> PdoConfig:
     cob = int(d.get(ci, 1))
     count = int(d.get(mi, 0))
     entries = tuple(MapEntry.from_raw(int(d.get(mi, s))) for s in range(1, count + 1))
+    layout, keys = _layout(d, entries)
     return PdoConfig(
         is_tx=is_tx,
         number=number,
@@ -92,6 +115,9 @@ def read_config(d: DeviceDictionary, is_tx: bool, number: int) -> PdoConfig:
         inhibit_100us=int(d.get(ci, 3)) if d.has(ci, 3) else 0,
         event_timer_ms=int(d.get(ci, 5)) if d.has(ci, 5) else 0,
         entries=entries,
+        length_bytes=sum(e.bits for e in entries) // 8,
+        layout=layout,
+        keys=keys,
     )
 
 
@@ -162,6 +188,9 @@ def check_write(d: DeviceDictionary, index: int, sub: int, value: Value) -> None
 
 def pack(d: DeviceDictionary, cfg: PdoConfig) -> bytes:
     """The TPDO's data from the current object values."""
+    if cfg.layout is not None:
+        values = d.values
+        return cfg.layout.pack(*[values[k] for k in cfg.keys])
     out = bytearray()
     for e in cfg.entries:
         out += d.encode(e.index, e.sub)
@@ -170,6 +199,9 @@ def pack(d: DeviceDictionary, cfg: PdoConfig) -> bytes:
 
 def unpack(d: DeviceDictionary, cfg: PdoConfig, data: bytes) -> list[tuple[int, int, int]]:
     """An RPDO's data -> [(index, sub, value)] of its mapped objects (dummies skipped)."""
+    if cfg.layout is not None:
+        got = cfg.layout.unpack_from(data)
+        return [(k[0], k[1], v) for k, v in zip(cfg.keys, got, strict=True)]
     out = []
     pos = 0
     for e in cfg.entries:
@@ -211,7 +243,9 @@ class PdoEngine:
         self.tx_numbers = pdo_numbers(d, True)
         self.rx_numbers = pdo_numbers(d, False)
         self.tpdos: list[PdoConfig] = []
+        self.event_tpdos: list[PdoConfig] = []
         self.rpdos: dict[int, PdoConfig] = {}  # by COB-ID, valid ones only
+        self._rpdo_numbers: dict[int, PdoConfig] = {}
         self._tx: dict[int, _TpdoState] = {}
         self._held: dict[int, bytes] = {}  # RPDO number -> data awaiting the next SYNC
         self._rx_last_ns: dict[int, int] = {}  # RPDO number -> last reception (deadline)
@@ -224,11 +258,13 @@ class PdoEngine:
         """Read every PDO's objects (on entering OPERATIONAL, and after a PDO object changed)."""
         d = self.d
         self.tpdos = [c for n in self.tx_numbers if (c := read_config(d, True, n)).valid]
+        self.event_tpdos = [c for c in self.tpdos if not c.synchronous]
         self.rpdos = {}
         for n in self.rx_numbers:
             c = read_config(d, False, n)
             if c.valid:
                 self.rpdos[c.cob_id] = c
+        self._rpdo_numbers = {c.number: c for c in self.rpdos.values()}
         old = self._tx
         self._tx = {}
         for c in self.tpdos:
@@ -299,10 +335,8 @@ class PdoEngine:
         """Event-driven TPDOs due now: event timer expired, or an application event whose data
         changed, each no sooner than its inhibit time after its last transmission."""
         self._fresh(now_ns)
-        out = []
-        for c in self.tpdos:
-            if c.synchronous:
-                continue
+        out: list[Frame] = []
+        for c in self.event_tpdos:
             st = self._tx[c.number]
             inhibit_ok = (
                 st.last_tx_ns is None or now_ns - st.last_tx_ns >= c.inhibit_100us * 100_000
@@ -322,11 +356,16 @@ class PdoEngine:
                 st.pending_event = False
         return out
 
+    @property
+    def has_timers(self) -> bool:
+        """Event-driven TPDOs or RPDO deadlines to watch (else no timer at all)."""
+        return bool(self.event_tpdos or self._rx_last_ns or self.dirty)
+
     def next_deadline_ns(self) -> int | None:
         due: list[int] = []
-        for c in self.tpdos:
+        for c in self.event_tpdos:
             st = self._tx.get(c.number)
-            if st is None or c.synchronous:
+            if st is None:
                 continue
             if st.next_event_ns is not None:
                 due.append(st.next_event_ns)
@@ -340,10 +379,7 @@ class PdoEngine:
 
     # ------------------------------------------------------------ RPDOs
     def _rpdo_by_number(self, n: int) -> PdoConfig | None:
-        for c in self.rpdos.values():
-            if c.number == n:
-                return c
-        return None
+        return self._rpdo_numbers.get(n)
 
     def is_rpdo(self, cob_id: int, now_ns: int) -> bool:
         self._fresh(now_ns)
@@ -381,7 +417,9 @@ class PdoEngine:
 
     def expired_rpdos(self, now_ns: int) -> list[int]:
         """RPDOs whose deadline (sub-index 5, ms) passed since their last reception."""
-        out = []
+        out: list[int] = []
+        if not self._rx_last_ns:
+            return out
         for n, last in self._rx_last_ns.items():
             c = self._rpdo_by_number(n)
             if c is None or not c.event_timer_ms or n in self._rx_timed_out:

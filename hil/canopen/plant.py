@@ -58,6 +58,7 @@ from hil.warmup import warm_up
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import ParameterError
 from plant_emulator.hydraulics import params_array
+from plant_emulator.jit import direct
 from plant_emulator.model import N_POWER, POWER_INDEX
 from plant_emulator.params import RigParams
 
@@ -91,12 +92,15 @@ class CylinderPlant:
         self.kinetic0 = 0.5 * self.params.mass_kg * float(self.x[1]) ** 2
         self.energy = np.zeros(N_POWER)
         self._pp = params_array(self.params)
+        self._advance = plant_kernels.advance_substeps
         self.k = 0
         self.capacity = scenario.samples
         self.recorder = PlantRecorder(
             self.capacity, self.model, self.params, config or ControllerConfig()
         )
         self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
+        self._scenario_energy: np.ndarray | None = None
+        self._scenario_kinetic: float | None = None
 
     @property
     def t_s(self) -> float:
@@ -136,13 +140,18 @@ class CylinderPlant:
         for i, (j0, u1, u2) in enumerate(segments):
             j1 = segments[i + 1][0] if i + 1 < len(segments) else self.n_sub
             if j1 > j0:
-                plant_kernels.advance_substeps(
+                self._advance(
                     self.model.model_id, t0, j0, j1, self.x, u1, u2, self._pp, self.h, self.energy
                 )
+                if self._advance is plant_kernels.advance_substeps:  # compiled now: its entry
+                    self._advance = direct(plant_kernels.advance_substeps)
         if rec:
             self.recorder.u[k, 0], self.recorder.u[k, 1] = segments[-1][1], segments[-1][2]
             self.compute_ns[k] = time.perf_counter_ns() - start
         self.k += 1
+        if self.k == self.capacity:  # the scenario's energy, before any interval after it
+            self._scenario_energy = self.energy.copy()
+            self._scenario_kinetic = 0.5 * self.params.mass_kg * float(self.x[1]) ** 2
 
     def arrays(self) -> dict[str, np.ndarray]:
         n = min(self.k, self.capacity)
@@ -151,12 +160,18 @@ class CylinderPlant:
         return out
 
     def result(self) -> dict[str, Any]:
-        e = self.energy
+        """Energies and kinetic change over the scenario's samples (the recorded ones); the
+        intervals integrated after them (a safe stop's) are in ``energy_total_j``."""
+        e = self._scenario_energy if self._scenario_energy is not None else self.energy
+        kin = self._scenario_kinetic
+        if kin is None:
+            kin = 0.5 * self.params.mass_kg * float(self.x[1]) ** 2
         return {
             "samples": self.k,
             "recorded": min(self.k, self.capacity),
             "energy_j": {name: float(e[i]) for name, i in POWER_INDEX.items()},
-            "kinetic_change_j": 0.5 * self.params.mass_kg * float(self.x[1]) ** 2 - self.kinetic0,
+            "kinetic_change_j": kin - self.kinetic0,
+            "energy_total_j": {name: float(self.energy[i]) for name, i in POWER_INDEX.items()},
         }
 
 
@@ -391,6 +406,7 @@ def run_rig(
     idle_timeout_s: float = 10.0,
     done_idle_s: float = 2.0,
     max_wall_s: float | None = None,
+    on_ready: Callable[[], None] | None = None,
 ) -> str:
     """Serve the bus until told to stop (returns why): power on (three boot-ups), then per frame
     or timer: the rig's answer on the bus. Ends ``done_idle_s`` after the last SYNC once the
@@ -400,6 +416,8 @@ def run_rig(
     start = clock.now_ns()
     for f in rig.power_on(start):
         port.send(f)
+    if on_ready is not None:
+        on_ready()  # the devices are up: a master may start now
     last_rx = last_sync = start
     while True:
         if stop():
@@ -512,17 +530,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{profile.node_ids}, {scenario.rate_hz:g} Hz, {scenario.duration_s:g} s",
         file=sys.stderr,
     )
-    print(READY, flush=True)
     status = "error"
     try:
-        status = run_rig(rig, port, stop=stop, idle_timeout_s=args.idle_timeout_s,
-                         done_idle_s=args.done_idle_s, max_wall_s=args.max_wall_s)  # fmt: skip
+        status = run_rig(
+            rig,
+            port,
+            stop=stop,
+            idle_timeout_s=args.idle_timeout_s,
+            done_idle_s=args.done_idle_s,
+            max_wall_s=args.max_wall_s,
+            on_ready=lambda: print(READY, flush=True),
+        )
     except BusError as exc:
         status = f"error: {exc}"
         print(f"hil.canopen.plant: {status}", file=sys.stderr)
     finally:
-        doc = {**rig.result(), "status": status, "profile": str(profile.path), "bus": port.stats(),
-               "bus_config": cfg.describe()}  # fmt: skip
+        doc = {
+            **rig.result(),
+            "status": status,
+            "profile": str(profile.path),
+            "bus": port.stats(),
+            "bus_config": cfg.describe(),
+        }
         port.close()
         doc["log"] = None if log_path is None else str(log_path)
         (out / "plant.json").write_text(json.dumps(doc, indent=1, default=str))

@@ -27,8 +27,21 @@ def test_emulator_process_on_hil_local(tmp_path: Path) -> None:
     network.listeners.append(tap)
     network.connect(interface="hil_local", channel=channel)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.canopen.plant", "--interface", "hil_local", "--channel", channel,
-         "--out", str(tmp_path), "--duration-s", "0.5", "--max-wall-s", "60"],  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "hil.canopen.plant",
+            "--interface",
+            "hil_local",
+            "--channel",
+            channel,
+            "--out",
+            str(tmp_path),
+            "--duration-s",
+            "0.5",
+            "--max-wall-s",
+            "60",
+        ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

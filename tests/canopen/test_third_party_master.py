@@ -18,8 +18,11 @@ from hil.canopen.od import Abort
 
 from .helpers import EmulatorThread, Tap, emulator, start
 
-EDS = {5: "dbc/cia406_position_sensor.eds", 16: "dbc/cia408_directional_valve.eds",
-       17: "dbc/cia408_pressure_valve.eds"}  # fmt: skip
+EDS = {
+    5: "dbc/cia406_position_sensor.eds",
+    16: "dbc/cia408_directional_valve.eds",
+    17: "dbc/cia408_pressure_valve.eds",
+}
 
 
 @pytest.fixture
@@ -145,8 +148,12 @@ def test_remote_node_master_full_session(net) -> None:
 
     # the climb 0x08 -> 0x09 -> 0x0B -> 0x0F, each step confirmed on 0x6041
     for node in (dv, pv):
-        for cw, state in ((0x08, ValveState.INIT), (0x09, ValveState.DISABLED),
-                          (0x0B, ValveState.HOLD), (0x0F, ValveState.ACTIVE)):  # fmt: skip
+        for cw, state in (
+            (0x08, ValveState.INIT),
+            (0x09, ValveState.DISABLED),
+            (0x0B, ValveState.HOLD),
+            (0x0F, ValveState.ACTIVE),
+        ):
             node.sdo[0x6040].raw = cw
             assert node.sdo[0x6041].raw & 0xF == state
     with _aborts(Abort.DEVICE_STATE):

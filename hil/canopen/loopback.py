@@ -1,0 +1,102 @@
+"""The master and the emulator in one process, without a bus: deterministic runs and tests.
+
+:class:`LoopbackLink` is a :class:`hil.canopen.master.Link` whose other end is a
+:class:`hil.canopen.plant.CanopenRig` stepped in the same thread on a fake clock: a frame the
+master sends is handled by the rig at once, the rig's answers queue up for the master's next
+receive; a receive that finds nothing moves the fake clock to the rig's next timer (heartbeats,
+event timers, deadlines) or to the end of the wait. In lockstep, every SYNC moves the clock by
+one SYNC period first, so the devices' timers (heartbeats) run on the run's own time axis.
+Every frame is kept, in order, with its time: the run's exact bus trace (:meth:`candump`).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+
+from hil.canbits import frame_bits
+from hil.canopen.plant import CanopenRig
+from hil.clock import NS
+from hil.codec import Frame
+
+
+class LoopbackLink:
+    def __init__(
+        self,
+        rig: CanopenRig,
+        start_ns: int = 0,
+        sync_advance_ns: int = 0,
+        on_sync: Callable[[int], None] | None = None,
+        drop: Callable[[Frame], bool] | None = None,
+    ) -> None:
+        """``on_sync(n)`` runs before the n-th SYNC reaches the devices (n = 1, 2, ...: fault
+        injection); ``drop(frame)`` True loses a device's frame before the master gets it."""
+        self.rig = rig
+        self.on_sync = on_sync
+        self.drop = drop
+        self.syncs = 0
+        self.t_ns = start_ns
+        self.start_ns = start_ns
+        self.sync_advance_ns = sync_advance_ns
+        self._inbox: deque[tuple[Frame, int]] = deque()
+        self.trace: list[tuple[int, Frame, str]] = []  # (t_ns, frame, "master" | "devices")
+        self.powered = False
+
+    def power_on(self) -> None:
+        """The devices' power-on (their boot-up messages), before the master starts."""
+        rig = self.rig
+        rig.warm_up()
+        self._deliver(rig.power_on(self.t_ns))
+        self.powered = True
+
+    def _deliver(self, frames: list[Frame]) -> None:
+        for f in frames:
+            self.trace.append((self.t_ns, f, "devices"))
+            if self.drop is not None and self.drop(f):
+                continue
+            self._inbox.append((f, self.t_ns))
+
+    def _advance_to(self, t_ns: int) -> None:
+        """Move the clock to ``t_ns``, running every device timer due on the way."""
+        rig = self.rig
+        while (d := rig.next_deadline_ns()) is not None and d <= t_ns and not self._inbox:
+            self.t_ns = max(self.t_ns, d)
+            self._deliver(rig.poll(self.t_ns))
+        if not self._inbox:
+            self.t_ns = max(self.t_ns, t_ns)
+            self._deliver(rig.poll(self.t_ns))
+
+    # ------------------------------------------------------------ Link
+    def send(self, frame: Frame) -> None:
+        if frame.arbitration_id == self.rig.sensor.sync_cob_id:
+            if self.sync_advance_ns:
+                self._advance_to(self.t_ns + self.sync_advance_ns)
+            self.syncs += 1
+            if self.on_sync is not None:
+                self.on_sync(self.syncs)
+        self.trace.append((self.t_ns, frame, "master"))
+        self._deliver(self.rig.on_frame(frame, self.t_ns) + self.rig.poll(self.t_ns))
+
+    def recv(self, timeout_s: float) -> tuple[Frame, int] | None:
+        if not self._inbox:
+            self._advance_to(self.t_ns + round(max(0.0, timeout_s) * NS))
+        return self._inbox.popleft() if self._inbox else None
+
+    def now_ns(self) -> int:
+        return self.t_ns
+
+    def wait_until_ns(self, t_ns: int) -> None:
+        self._advance_to(t_ns)
+
+    # ------------------------------------------------------------ the trace
+    def candump(self, channel: str = "can0", relative: bool = True) -> list[str]:
+        """The trace in candump -L format: ``(seconds) channel ID#DATA``."""
+        t0 = self.start_ns if relative else 0
+        return [
+            f"({(t - t0) / NS:.6f}) {channel} {f.arbitration_id:03X}#{f.data.hex().upper()}"
+            for t, f, _ in self.trace
+        ]
+
+    def bits(self) -> int:
+        """Exact stuffed bits of every frame of the trace (hil.canbits)."""
+        return sum(frame_bits(f.arbitration_id, f.data, f.is_extended_id) for _, f, _ in self.trace)

@@ -1,0 +1,132 @@
+"""The entry points as processes: ``python -m hil.canopen.controller`` (in process, and against
+``python -m hil.canopen.plant`` over hil_local in lockstep, equal to hil sim sample for sample)."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from controller.controllers import ControllerConfig
+from hil.canopen.profile import load_network_profile
+from hil.canopen.wire import pdo_codec, quantisation
+from hil.sim import Scenario, simulate
+from plant_emulator.params import RigParams
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def _py(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ENV
+    )
+
+
+def test_help() -> None:
+    for module in ("hil.canopen.controller", "hil.canopen.plant"):
+        out = _py("-m", module, "--help")
+        assert out.returncode == 0 and "--interface" in out.stdout and "--timing" in out.stdout
+
+
+def test_bad_arguments_give_a_clear_error(tmp_path: Path) -> None:
+    out = _py(
+        "-m", "hil.canopen.controller", "--profile", str(tmp_path / "none.toml"), "--in-process"
+    )
+    assert out.returncode == 2 and "network profile" in out.stderr and "Traceback" not in out.stderr
+    out = _py(
+        "-m",
+        "hil.canopen.plant",
+        "--rate-hz",
+        "500",
+        "--interface",
+        "virtual",
+        "--out",
+        str(tmp_path),
+    )
+    assert out.returncode == 2 and "SYNC period" in out.stderr
+
+
+def test_in_process_run(tmp_path: Path) -> None:
+    out = _py(
+        "-m",
+        "hil.canopen.controller",
+        "--in-process",
+        "--timing",
+        "lockstep",
+        "--duration-s",
+        "0.3",
+        "--out",
+        str(tmp_path),
+    )
+    assert out.returncode == 0, out.stderr
+    doc = json.loads((tmp_path / "controller.json").read_text())
+    assert doc["status"] == "done" and doc["samples"] == 300
+    assert doc["metrics"]["max_abs_error_mm"] < 0.1
+    assert 46 <= doc["bus_load"]["load_pct"] <= 60
+    assert (tmp_path / "bus.log").read_text().startswith("(0.000000) can0 705#00")
+
+
+def test_lockstep_across_processes_equals_sim(tmp_path: Path) -> None:
+    """Both entry points on hil_local, lockstep: the emulator's record equals hil sim --rig sync
+    with the CANopen wire's resolution, sample for sample."""
+    channel = f"canopen-ls-{secrets.token_hex(4)}"
+    bus = ["--interface", "hil_local", "--channel", channel]
+    common = ["--timing", "lockstep", "--duration-s", "0.5"]
+    plant = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hil.canopen.plant",
+            *bus,
+            *common,
+            "--out",
+            str(tmp_path / "plant"),
+            "--done-idle-s",
+            "0.5",
+            "--max-wall-s",
+            "120",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+    try:
+        assert plant.stdout is not None
+        assert plant.stdout.readline().strip() == "HIL-CANOPEN-PLANT-READY"
+        ctrl = _py(
+            "-m",
+            "hil.canopen.controller",
+            *bus,
+            *common,
+            "--out",
+            str(tmp_path / "ctrl"),
+            timeout=180,
+        )
+    finally:
+        _, plant_err = plant.communicate(timeout=60)
+    assert ctrl.returncode == 0, ctrl.stderr
+    assert plant.returncode == 0, plant_err
+    cdoc = json.loads((tmp_path / "ctrl" / "controller.json").read_text())
+    assert cdoc["status"] == "done" and cdoc["samples"] == 500 and cdoc["missing_samples"] == 0
+    pdoc = json.loads((tmp_path / "plant" / "plant.json").read_text())
+    assert pdoc["status"] == "done"
+    y = np.load(tmp_path / "plant" / "plant.npz")["y_m"]
+    rig = RigParams(u1_delay_samples=1, u2_delay_samples=1)
+    scenario = Scenario(duration_s=0.5, rig=rig)
+    sim = simulate(
+        "ofdesc",
+        scenario,
+        ControllerConfig(rig=rig),
+        quantisation=quantisation(pdo_codec(load_network_profile())),
+    )
+    np.testing.assert_array_equal(y, sim.series["y_m"])
+    log = (tmp_path / "ctrl" / "bus.log").read_text()
+    assert " 000#8200" in log and " 000#0100" in log  # the master's reset and start, candump
