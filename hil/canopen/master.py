@@ -157,6 +157,8 @@ class CanopenMaster:
         self.cycle_now: Cycle | None = None
         self._sdo_reply: tuple[int, bytes] | None = None
         self.tpdo_counts: dict[int, int] = {}
+        self.last_status: dict[str, int] = {}  # the latest status word of each valve
+        self._fresh_status: dict[str, int] = {}  # received since the last supervision
         self.control_word = 0x08
         self._ods = {
             role: canopen.import_od(str(n.eds), n.node_id) for role, n in self.nodes.items()
@@ -225,7 +227,11 @@ class CanopenMaster:
                 cyc.alarms = int(part.fields.get("sensor_status", 0))
                 cyc.sensor_rx_ns = t_ns
             else:
-                cyc.status[self._valve_cobs[cob]] = int(part.fields["valve_state"])
+                word = int(part.fields["valve_state"])
+                role = self._valve_cobs[cob]
+                cyc.status[role] = word
+                self.last_status[role] = word
+                self._fresh_status[role] = word
                 if "ps_pa" in part.fields:
                     cyc.ps_pa = part.fields["ps_pa"]
             return
@@ -479,9 +485,13 @@ class CanopenMaster:
         self.write_checked(node, ci, 1, p.cob_id)
 
     # ------------------------------------------------------------------ the cycle
-    def cycle(self, send_sync: bool = True, wait_all: bool = True) -> Cycle:
+    def cycle(self, send_sync: bool = True, wait_all: bool | None = None) -> Cycle:
         """One period: the SYNC (at its deadline; lockstep: now), then the TPDOs it triggers until
-        all are in (``wait_all``), the sensor's is in, or the wait ends."""
+        all are in (``wait_all``; default: in lockstep only), the sensor's is in (the loop computes
+        at once: the valves' TPDOs are handled when they come, before the next SYNC), or the
+        wait ends."""
+        if wait_all is None:
+            wait_all = self.timing == "lockstep"
         link = self.link
         k = self.sync_count
         if send_sync and self.sync_running:
@@ -511,8 +521,8 @@ class CanopenMaster:
 
         def complete() -> bool:
             have_sensor = cyc.position_m is not None
-            if not (wait_all or self.timing == "lockstep"):
-                return have_sensor
+            if self.timing == "event" or not (wait_all or self.timing == "lockstep"):
+                return have_sensor  # event mode: the valves' TPDOs come on change and timer
             return have_sensor and all(v in cyc.status for v in valves)
 
         self.pump(cyc.sync_ns + wait_ns, complete)
@@ -545,7 +555,7 @@ class CanopenMaster:
         the status words; returns the cycle in which both report ``target``."""
         step_ns = round(self.timeouts.state_step_s * NS)
         order = [ValveState.INIT, ValveState.DISABLED, ValveState.HOLD, ValveState.ACTIVE]
-        cyc = self.cycle()
+        cyc = self.cycle(wait_all=True)
         states = self._valve_states(cyc)
         if any(s is None or s.is_fault for s in states.values()):
             # a fault state: 0x01 (FAULT_HOLD -> FAULT_DISABLED), then the bit-3 edge 0x09
@@ -560,8 +570,10 @@ class CanopenMaster:
         return cyc
 
     def _valve_states(self, cyc: Cycle) -> dict[str, ValveState | None]:
+        """The valves' states this cycle (event mode: their latest status words)."""
+        words = self.last_status if self.timing == "event" else cyc.status
         return {
-            r: state_of_status(cyc.status[r]) if r in cyc.status else None
+            r: state_of_status(words[r]) if r in words else None
             for r in ("directional_valve", "pressure_valve")
         }
 
@@ -569,7 +581,7 @@ class CanopenMaster:
         start = self.link.now_ns()
         while True:
             self.send_command(cw, 0.0, u2_v)
-            cyc = self.cycle()
+            cyc = self.cycle(wait_all=True)
             states = self._valve_states(cyc)
             if all(s in accept for s in states.values()):
                 return cyc
@@ -607,8 +619,9 @@ class CanopenMaster:
             sup.missing_sensor_in_row = 0
         if cyc.alarms:
             faults.append(f"sensor alarm 0x{cyc.alarms:04X} (0x6503)")
-        if self.timing != "event":
-            missing = [r for r in ("directional_valve", "pressure_valve") if r not in cyc.status]
+        fresh, self._fresh_status = self._fresh_status, {}
+        if self.timing != "event":  # SYNC modes: one TPDO per valve and cycle
+            missing = [r for r in ("directional_valve", "pressure_valve") if r not in fresh]
             if missing:
                 sup.missing_valve_in_row += 1
                 self.counters.add("missing_valve_tpdo")
@@ -616,7 +629,7 @@ class CanopenMaster:
                     faults.append(f"no TPDO from {missing} for {sup.missing_valve_in_row} cycles")
             else:
                 sup.missing_valve_in_row = 0
-        for role, word in cyc.status.items():
+        for role, word in fresh.items():
             state = state_of_status(word)
             if word & WARNING_BIT:
                 sup.warnings += 1

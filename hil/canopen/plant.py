@@ -440,7 +440,9 @@ def run_rig(
             if frame.arbitration_id == rig.sensor.sync_cob_id:
                 last_sync = now
             out = rig.on_frame(frame, now)
-        out += rig.poll(now)
+            deadline = rig.next_deadline_ns()
+        if deadline is not None and now >= deadline:  # timers only when one is due
+            out += rig.poll(now)
         for f in out:
             port.send(f)
         port.flush()

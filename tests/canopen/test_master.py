@@ -199,9 +199,17 @@ def test_node_loss_is_detected_within_the_configured_cycles() -> None:
         if n == 200:
             rig.pv.power_off()
 
-    res, rig, _, _, _, _ = _run(1.0, on_sync=kill)
-    assert "no TPDO from ['pressure_valve'] for 5 cycles" in res.status
-    assert res.samples == 200 - rig.started_at_sync + 4
+    res, rig, link, _, _, _ = _run(1.0, on_sync=kill)
+    # lockstep waits up to 2 s per cycle for a TPDO (the profile's lockstep value): the master's
+    # 10 s heartbeat timeout on the node or the 20 missing cycles, whichever comes first
+    assert "heartbeat of pressure_valve (node 17) lost" in res.status or (
+        "no TPDO from ['pressure_valve'] for 20 cycles" in res.status
+    )
+    assert res.samples <= 200 - rig.started_at_sync + 20
+    syncs = [t for t, f, _ in link.trace if f.arbitration_id == 0x80]
+    # lockstep's relaxed timeouts: 10 s heartbeat + one 2 s TPDO wait to detect, one more 2 s
+    # wait in the safe stop's first step (the dead valve cannot confirm)
+    assert link.trace[-1][0] - syncs[199] <= 16_000_000_000
 
 
 def test_sensor_alarm_stops_the_loop() -> None:
@@ -235,7 +243,7 @@ def test_lost_sensor_tpdos_coast_then_stop() -> None:
 
     lost["n"] = 0
     res, *_ = _run(1.0, drop=drop_many)
-    assert "no sensor TPDO for 5 cycles" in res.status
+    assert "no sensor TPDO for 20 cycles" in res.status
 
 
 def test_boot_fails_cleanly_without_a_node() -> None:
@@ -265,3 +273,47 @@ def test_devices_see_the_masters_heartbeat_and_stay_healthy() -> None:
         assert d.counters.get("heartbeat_lost") == 0 and d.counters.get("rpdo_timeouts") == 0
         assert d.hb.timeouts_ns == {1: 10_000_000_000}  # lockstep: the profile's 10 s
     assert rig.dv.emcy_log == [] and rig.pv.emcy_log == []
+
+
+# --------------------------------------------------------------------------- the other timings
+
+
+def test_sync_mode_in_process_equals_sim_and_detects_node_loss_in_20_ms() -> None:
+    """SYNC mode (the profile's own timeouts: 20 missing cycles, 150 ms heartbeat) on the fake
+    clock: the same samples as lockstep, and a dead valve found 20 cycles later."""
+    res, rig, link, rec, scenario, config = _run(0.5, timing="sync")
+    assert res.status == "done" and res.samples == 500
+    quantised = simulate(
+        "ofdesc", scenario, config, quantisation=quantisation(pdo_codec(load_network_profile()))
+    )
+    hil = result_from_records("ofdesc", scenario, rig.plant.arrays(), rec.arrays(), rig.result())
+    np.testing.assert_array_equal(hil.series["y_m"], quantised.series["y_m"])
+
+    def kill(rig, n: int) -> None:
+        if n == 200:
+            rig.pv.power_off()
+
+    res, rig, link, _, _, _ = _run(1.0, timing="sync", on_sync=kill)
+    assert "no TPDO from ['pressure_valve'] for 20 cycles" in res.status
+    syncs = [t for t, f, _ in link.trace if f.arbitration_id == 0x80]
+    stop = next(
+        t
+        for t, f, who in link.trace
+        if who == "master" and f == Frame(0x310, struct.pack("<Hh", 0x0B, 0))
+    )
+    assert stop - syncs[199] <= 22_000_000  # the safe stop began within 22 ms
+
+
+def test_event_mode_in_process_equals_sim_on_an_ideal_rig() -> None:
+    """Event mode: the sensor's 1 ms cyclic timer wakes the loop, the valves apply event RPDOs at
+    once (here with no transport delay: the in-process link has none), so the run equals hil sim
+    on the ideal rig with the wire's resolution."""
+    scenario = Scenario(duration_s=0.5)
+    config = ControllerConfig()
+    profile = load_network_profile()
+    res, rig, link, rec = run_in_process(profile, "ofdesc", scenario, config, "event")
+    assert res.status == "done" and res.samples == 500
+    assert not any(f.arbitration_id == 0x80 for _, f, _ in link.trace)  # no SYNC at all
+    hil = result_from_records("ofdesc", scenario, rig.plant.arrays(), rec.arrays(), rig.result())
+    quantised = simulate("ofdesc", scenario, config, quantisation=quantisation(pdo_codec(profile)))
+    np.testing.assert_array_equal(hil.series["y_m"], quantised.series["y_m"])
