@@ -26,10 +26,10 @@ are reported with their reason (timeout, no qemu, no kernel). Python 3.11 standa
 from __future__ import annotations
 
 import argparse
-import os
 import csv
 import json
 import math
+import os
 import re
 import shutil
 import subprocess

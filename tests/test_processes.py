@@ -294,7 +294,7 @@ def test_lockstep_with_the_realistic_rig_equals_offline(tmp_path: Path) -> None:
             "--out",
             str(out),
             "--no-plots",
-        ],  # fmt: skip
+        ],
         capture_output=True,
         text=True,
         timeout=300,

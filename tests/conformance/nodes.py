@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import atexit
 import itertools
 import os
 import signal
@@ -88,6 +89,16 @@ def message(frame_id: int, data: bytes, *, extended: bool = False) -> can.Messag
     return can.Message(arbitration_id=frame_id, data=data, is_extended_id=extended, dlc=len(data))
 
 
+_live: list[Proc] = []
+
+
+@atexit.register
+def _no_process_left_behind() -> None:
+    for proc in _live:
+        if proc.p.poll() is None:
+            proc.p.kill()
+
+
 class Proc:
     """One project process. ``lines`` holds (monotonic_ns, line) of its stdout."""
 
@@ -109,6 +120,7 @@ class Proc:
             bufsize=1,
             start_new_session=True,  # a signal for it does not reach the test process
         )
+        _live.append(self)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 

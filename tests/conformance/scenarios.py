@@ -20,9 +20,7 @@ import numpy as np
 
 from .links import ControllerLink, Position
 from .nodes import EMULATED, SLOW, BusSpec, Proc, open_bus
-from .wire import ACTIVE, HOLD, Codec
-
-RATE_LOCKSTEP = 1000.0
+from .wire import ACTIVE, HOLD, Codec, e2e_crc
 
 
 @dataclass
@@ -125,21 +123,21 @@ def run_scenarios(scns: list[Scenario], bus_spec_for: Callable[[str], BusSpec], 
     first (their start-up, ~1-2 s each, overlaps; only for processes that wait for this side,
     on buses of their own)."""
     runs: dict[str, Run] = {}
-    if start_together:
-        started = []
-        try:
+    started: list[Started] = []
+    try:
+        if start_together:
             for scn in scns:
                 started.append(start(scn, bus_spec_for(scn.name), workdir))
-        except Exception:
             for st in started:
-                st.proc.terminate()
-                st.bus.shutdown()
-            raise
+                runs[st.scenario.name] = execute(st)
+        else:
+            for scn in scns:
+                started.append(start(scn, bus_spec_for(scn.name), workdir))
+                runs[scn.name] = execute(started[-1])
+    finally:  # whatever happened (an interrupt too): no process is left behind
         for st in started:
-            runs[st.scenario.name] = execute(st)
-    else:
-        for scn in scns:
-            runs[scn.name] = execute(start(scn, bus_spec_for(scn.name), workdir))
+            if st.proc.p.poll() is None:
+                st.proc.terminate()
     return runs
 
 
@@ -329,8 +327,6 @@ def _send_bad(link: ControllerLink, cls: str, p: Position) -> dict[str, Any]:
 
 def codec_crc_fixed(codec: Codec, data: bytes) -> bytes:
     """``data`` (a ValveCommand payload, any length) with the CRC recomputed over it."""
-    from .wire import e2e_crc
-
     spec = codec.spec("ValveCommand")
     assert spec.data_id is not None
     return bytes([e2e_crc(spec.data_id, data, 0)]) + data[1:]
@@ -600,8 +596,6 @@ def _drive_controller(run: Run, drv: PlantDriver) -> None:
         drv.step(k)
         k += 1
     full = link.position_frame(k, reference(k) + OFFSET_M)
-    from .wire import e2e_crc
-
     short = bytes([e2e_crc(0x1100, full[:7], 0)]) + full[1:7]
     b = drv.step(k, data=short, tag="dlc-bad", expect_answer=False, wait=0.15)
     g = drv.step(k, tag="dlc-good", wait=1.0)
