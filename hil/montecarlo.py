@@ -919,13 +919,17 @@ class DaskExecutor(Executor):
             if workers is None or workers < 1:
                 raise ParameterError(f"--workers must be >= 1, got {workers!r}")
             self.kind = "dask-local"
-            self._cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
-                silence_logs=logging.ERROR,
-            )
+            import dask
+
+            # the workers' statistical profiler (a dashboard diagnostic) costs ~10 % CPU here
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                self._cluster = LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
+                    silence_logs=logging.ERROR,
+                )
             self._client = Client(self._cluster)
             self._client.wait_for_workers(workers, timeout=120)
             # our own worker processes share the terminal: Ctrl-C is the parent's to handle
@@ -1657,7 +1661,7 @@ def add_montecarlo_parser(sub: Any) -> argparse.ArgumentParser:
         "cluster; write results.parquet/.csv (one row per variant and controller), "
         "summary.json and figures. Rerunning into the same --out resumes.",
         epilog="--vary NAME=DIST:ARGS, DIST one of uniform:LO,HI loguniform:LO,HI "
-        "normal:sigma=S[,mean=M] lognormal:sigma=S[,median=M] fixed:V, values as -20%%, 0.5x or "
+        "normal:sigma=S[,mean=M] lognormal:sigma=S[,median=M] fixed:V, values as -20%, 0.5x or "
         "absolute SI numbers; NAME a PlantParams field (bulk_modulus_pa, "
         "disturbance.d1_amp_mps2, ...) or rig.* (rig.spool_bandwidth_hz, rig.spool_damping, "
         "rig.prv_time_constant_s, rig.command_delay_s, rig.u1_delay_samples, "

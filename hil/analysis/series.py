@@ -39,7 +39,8 @@ def lumped_x4(plant: dict[str, NDArray[np.float64]], nominal: PlantParams) -> ND
     cols = ("y_m", "v_mps", "x3_mps2", "x3_rate_mps3", "u1_v", "ps_pa")
     arrays = [np.ascontiguousarray(plant[c], dtype=np.float64) for c in cols]
     lumped = np.full(arrays[0].shape[0], np.nan)
-    _lumped_series(params_array(nominal), *arrays, lumped)
+    y, v, x3, x3_rate, u1, ps = arrays
+    _lumped_series(params_array(nominal), y, v, x3, x3_rate, u1, ps, lumped)
     return lumped
 
 

@@ -14,7 +14,8 @@ from hil.analysis.plots import plot_timing
 from hil.analysis.timing import bus_section, timing_section
 from hil.bus.config import bus_config_from_args
 from hil.cli.options import prepare_out
-from hil.cli.scenario import scenario_from_args
+from hil.cli.run import add_run_options
+from hil.cli.scenario import add_scenario_options, scenario_from_args
 from hil.orchestration.jitter import (
     FIGURES,
     _per_sample,

@@ -99,7 +99,7 @@ def load_plant_params(spec: str | Path) -> PlantParams:
 def scaled(p: PlantParams, factors: Mapping[str, float]) -> PlantParams:
     """``p`` with fields multiplied by ``factors`` (e.g. ``{"mass_kg": 1.2}``): mismatch studies."""
     known = _fields(PlantParams)
-    changes: dict[str, float] = {}
+    changes: dict[str, Any] = {}
     for key, factor in factors.items():
         if key not in known or key == "disturbance":
             raise ParameterError(f"cannot scale {key!r}: not a numeric PlantParams field")

@@ -41,7 +41,7 @@ def test_emulator_process_on_hil_local(tmp_path: Path) -> None:
             "0.5",
             "--max-wall-s",
             "60",
-        ],  # fmt: skip
+        ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
