@@ -122,9 +122,9 @@ from numpy.typing import NDArray
 
 from controller.controllers import CONTROLLER_NAMES, ControllerConfig
 from hil.analysis.sim import Quantisation, simulate
-from hil.cli.options import parse_controllers, prepare_out
-from hil.cli.progress import ProgressBar, log
-from hil.cli.scenario import add_scenario_options, scenario_from_args
+from hil.apps.options import parse_controllers, prepare_out
+from hil.apps.scenario_options import add_scenario_options, scenario_from_args
+from hil.core.progress import ProgressBar, log
 from hil.core.records import SimResult
 from hil.core.scenario import Scenario
 from plant_emulator.errors import ParameterError

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import main
-from hil.cli.progress import ProgressBar
+from hil.core.progress import ProgressBar
 
 
 def test_progress_off_a_terminal_is_plain_lines(

@@ -305,8 +305,8 @@ def test_lockstep_with_the_realistic_rig_equals_offline(tmp_path: Path) -> None:
     got = json.loads((out / "summary.json").read_text())
     assert got["settings"]["rig"] == "realistic" and got["settings"]["command_delay_samples"] == 1
     from hil.analysis.report import controller_metrics
+    from hil.apps.scenario_options import scenario_from_args
     from hil.cli import build_parser
-    from hil.cli.scenario import scenario_from_args
 
     args = build_parser().parse_args(["sim", "--rig", "realistic", "--duration-s", "1.0"])
     sc, cfg = scenario_from_args(args)

@@ -11,7 +11,7 @@ from typing import Any
 
 from controller.controllers import ControllerConfig
 from hil.analysis.sim import simulate
-from hil.cli.progress import ProgressBar
+from hil.core.progress import ProgressBar
 from hil.core.records import SimResult
 from hil.core.scenario import Scenario
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -30,6 +29,7 @@ from hil.core.records import (
     SimResult,
 )
 from hil.core.scenario import Scenario
+from hil.wire.types import Quantisation as Quantisation  # re-exported: sim's input
 from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import InvalidInput
 from plant_emulator.hydraulics import params_array
@@ -37,24 +37,6 @@ from plant_emulator.model import N_POWER, POWER_INDEX, PlantModel
 
 Quantiser = Callable[[float], float]
 Actuator = Callable[[float, float], tuple[float, float]]
-
-
-@dataclass(frozen=True)
-class Quantisation:
-    """The wire's resolution of position and commands, as the compiled loop applies it.
-
-    Each row is (enabled, scale, offset, min, max, si_per_unit) of one DBC signal: position_m,
-    u1_v, u2_v. A value is quantised as the codec encodes then decodes it,
-    ``(round((v/si - offset)/scale) * scale + offset) * si``; a value outside [min, max] is
-    passed unchanged (the sensor would report a fault, the codec would refuse the command).
-    Built from a device profile by :meth:`hil.analysis.resolution.ProfileResolution.quantisation`.
-    """
-
-    table: NDArray[np.float64]
-
-    @staticmethod
-    def none() -> Quantisation:
-        return Quantisation(np.zeros((3, 6)))
 
 
 @njit(cache=True, error_model="numpy")

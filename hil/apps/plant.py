@@ -12,14 +12,15 @@ import dataclasses
 import logging
 from pathlib import Path
 
+from hil.apps.scenario_options import scenario_from_args
 from hil.bus.config import (
     bus_config_from_args,
     open_bus,
 )
 from hil.bus.port import BusPort
-from hil.cli.scenario import scenario_from_args
 from hil.core.errors import HilError
 from hil.core.files import write_json, write_npz
+from hil.core.rig import rig_settings
 from hil.core.signals import StopFlag
 from hil.faults.bus import with_faults
 from hil.faults.plant import PlantFaults
@@ -132,6 +133,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
                 "first_seen": emu.first_seen,
                 "slips": emu.slips.as_dict() if emu.slips is not None else None,
                 "catch_up": args.catch_up,
+                "rig": rig_settings(args),
                 "compile_s": warm,
             }
         )

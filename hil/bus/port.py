@@ -20,8 +20,8 @@ from typing import Any
 
 import can
 
+from hil.core.counters import Counters, RateLimitedLog
 from hil.core.errors import BusError
-from hil.nodes.supervision import Counters, RateLimitedLog
 from hil.wire.canbits import frame_bits, frame_bits_many
 from hil.wire.types import Frame
 

@@ -218,8 +218,8 @@ class _Stop:
 
 
 def add_options(p: argparse.ArgumentParser) -> None:
+    from hil.apps.scenario_options import add_scenario_options
     from hil.bus.config import add_bus_options
-    from hil.cli.scenario import add_scenario_options
 
     p.add_argument("--profile", default="cia408", help="network profile: 'cia408' or a TOML path")
     p.add_argument(
@@ -281,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_options(p)
     args = p.parse_args(argv)
     stop = _Stop()
-    from hil.cli.scenario import scenario_from_args
+    from hil.apps.scenario_options import scenario_from_args
 
     try:
         profile = load_network_profile(args.profile)

@@ -451,7 +451,7 @@ def run_rig(
 
 
 def add_options(p: argparse.ArgumentParser) -> None:
-    from hil.cli.scenario import add_scenario_options
+    from hil.apps.scenario_options import add_scenario_options
 
     p.add_argument("--profile", default="cia408", help="network profile: 'cia408' or a TOML path")
     p.add_argument(
@@ -506,8 +506,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = _Stop()
     try:
+        from hil.apps.scenario_options import scenario_from_args
         from hil.bus.config import bus_config_from_args
-        from hil.cli.scenario import scenario_from_args
 
         profile = load_network_profile(args.profile)
         scenario, config = scenario_from_args(args)

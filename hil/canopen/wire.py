@@ -5,7 +5,7 @@ over ``dbc/cia408_pdo.dbc``, except that stock CANopen PDOs carry no sample coun
 :func:`hil.wire.codec.load_profile` requires of position and command messages. :func:`pdo_codec`
 builds the same :class:`hil.wire.codec.Codec` from the same pieces without that one check.
 
-Adapter note (a hook for ``hil/codec.py``): it compiles the messages with the codec's own
+Adapter note (a hook for ``hil/wire/profile.py``): it compiles the messages with the codec's own
 ``_compile_message``; a public ``load_profile(path, require_sample_counter=False)`` would make it
 a plain call.
 """
@@ -17,11 +17,11 @@ from typing import Any
 import cantools
 import numpy as np
 
-from hil.analysis.sim import Quantisation
 from hil.canopen.profile import MapEntry, NetworkProfile
 from hil.core.errors import ProfileError
 from hil.wire.codec import Codec
 from hil.wire.profile import Profile, _compile_message
+from hil.wire.types import Quantisation
 
 
 def pdo_codec(profile: NetworkProfile) -> Codec:
@@ -46,7 +46,7 @@ def pdo_codec(profile: NetworkProfile) -> Codec:
 
 def quantisation(codec: Codec) -> Quantisation:
     """The wire's resolution of position, u1 and u2 as ``hil sim`` models it (like
-    ``hil sim --wire-quantisation``, for this network)."""
+    ``hil sim --quantise``, for this network)."""
     table = np.zeros((3, 6))
     for row, (group, name) in enumerate(
         (("position", "position_m"), ("command", "u1_v"), ("command", "u2_v"))

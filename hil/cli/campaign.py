@@ -8,9 +8,9 @@ import json
 import logging
 from typing import Any
 
-from hil.cli.options import prepare_out
+from hil.apps.options import prepare_out
+from hil.apps.scenario_options import add_scenario_options, scenario_from_args
 from hil.cli.run import add_run_options
-from hil.cli.scenario import add_scenario_options, scenario_from_args
 from hil.core.errors import HilError
 from hil.faults.spec import role_ids
 from hil.orchestration.campaign import (

@@ -11,8 +11,8 @@ import argparse
 from typing import Any
 
 from controller.controllers import CONTROLLER_NAMES
+from hil.apps.options import add_bus_timing_option, add_fault_options, add_nominal_plant_option
 from hil.bus.config import add_bus_options
-from hil.cli.options import add_bus_timing_option, add_fault_options, add_nominal_plant_option
 from hil.core.rig import add_rig_options
 from hil.nodes.controller import ControllerSafety
 from hil.rt.settings import add_rt_options, add_wait_options

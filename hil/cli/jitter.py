@@ -12,10 +12,10 @@ import numpy as np
 
 from hil.analysis.plots import plot_timing
 from hil.analysis.timing import bus_section, timing_section
+from hil.apps.options import prepare_out
+from hil.apps.scenario_options import add_scenario_options, scenario_from_args
 from hil.bus.config import bus_config_from_args
-from hil.cli.options import prepare_out
 from hil.cli.run import add_run_options
-from hil.cli.scenario import add_scenario_options, scenario_from_args
 from hil.orchestration.jitter import (
     FIGURES,
     _per_sample,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from hil.apps.options import add_bus_timing_option, add_fault_options
+from hil.apps.scenario_options import add_scenario_options
 from hil.bus.config import add_bus_options
-from hil.cli.options import add_bus_timing_option, add_fault_options
-from hil.cli.scenario import add_scenario_options
 from hil.nodes.plant import MODES
 from hil.rt.settings import add_rt_options, add_wait_options
 

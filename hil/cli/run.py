@@ -10,13 +10,13 @@ import time
 from typing import Any
 
 from hil.analysis.timing import host_warning
+from hil.apps.options import add_bus_timing_option, add_fault_options
+from hil.apps.scenario_options import add_scenario_options, scenario_from_args
 from hil.bus.config import (
     add_bus_options,
     bus_config_from_args,
 )
-from hil.cli.options import add_bus_timing_option, add_fault_options
 from hil.cli.plant import add_catch_up_option
-from hil.cli.scenario import add_scenario_options, scenario_from_args
 from hil.core.rig import rig_settings
 from hil.nodes.plant import MODES
 from hil.orchestration.launch import raise_interrupted, run_one
@@ -70,8 +70,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.analysis import plots
     from hil.analysis.report import build_summary, format_table, write_summary, write_timeseries
     from hil.analysis.timing import bus_section, format_bus, timing_section
+    from hil.apps.options import parse_controllers, prepare_out
     from hil.bus.config import free_udp_port
-    from hil.cli.options import parse_controllers, prepare_out
 
     scenario, _ = scenario_from_args(args)
     names = parse_controllers(args.controllers)

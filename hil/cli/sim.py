@@ -20,8 +20,8 @@ from hil.analysis.report import (
     write_summary,
     write_timeseries,
 )
-from hil.cli.options import parse_controllers, prepare_out
-from hil.cli.scenario import add_scenario_options, scenario_from_args
+from hil.apps.options import parse_controllers, prepare_out
+from hil.apps.scenario_options import add_scenario_options, scenario_from_args
 from hil.core.rig import rig_settings
 from plant_emulator.errors import HilError
 

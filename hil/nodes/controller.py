@@ -200,6 +200,9 @@ class ControllerNode:
         self._prev_y: float | None = None
         self._implausible = 0
         self.valve_fault_seen = False
+        # the valve reported FAULT since this controller last entered FAULT: leaving FAULT then
+        # needs twice the re-arm count, even after the valve is back in HOLD (protocol, section 4)
+        self._valve_fault_in_episode = False
         # one row per answered sample in a preallocated ring: constant memory (default: the whole
         # run when its length is known, else the last 60 s)
         capacity = record_samples or samples or round(60.0 / period_s)
@@ -282,6 +285,7 @@ class ControllerNode:
             if not self.valve_fault_seen:
                 self.counters.add("valve_fault_reports")
             self.valve_fault_seen = True
+            self._valve_fault_in_episode = True
             if self.state == "ACTIVE":
                 self._fault(t_ns, "the valve reports FAULT: acknowledge and re-arm")
         elif state is not None:
@@ -406,7 +410,10 @@ class ControllerNode:
         if (
             self._good_in_fault < self.safety.rearm_frames
             or self._same_count > 0
-            or (self.valve_fault_seen and self._good_in_fault < 2 * self.safety.rearm_frames)
+            or (
+                (self.valve_fault_seen or self._valve_fault_in_episode)
+                and self._good_in_fault < 2 * self.safety.rearm_frames
+            )
         ):
             self.last_sample, self.k = sample, k
             frames = self._safe_frames(sample)
@@ -435,6 +442,7 @@ class ControllerNode:
         )
         self.counters.add("rearms")
         self.state = "ACTIVE"
+        self._valve_fault_in_episode = False
         return self._answer(k, sample, y, t_rx_ns)
 
     def _answer(self, k: int, sample: int, y: float, t_rx_ns: int) -> list[Frame]:

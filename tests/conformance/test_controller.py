@@ -224,7 +224,10 @@ def test_valve_fault_rearm_needs_40_positions(ctrl: Run) -> None:
     modes = [commands(ex)[0].decoded.raw["Mode"] for ex in log[1:]]
     first_active = next((i + 1 for i, m in enumerate(modes) if m == ACTIVE), None)
     assert first_active is not None, "never ACTIVE again"
-    assert first_active > 40, f"ACTIVE again at the {first_active}th position after the report"
+    # as test_fault_answers_safe_then_rearms: the 40th valid position is answered ACTIVE (41st
+    # if the report arrived just before that position's own count started)
+    assert first_active in (40, 41), f"ACTIVE again at the {first_active}th position after the report"
+    assert all(m != ACTIVE for m in modes[: first_active - 1])
 
 
 def test_position_timeout_sends_the_safe_command(ctrl_timeout: Run) -> None:

@@ -95,27 +95,32 @@ def test_arming_straight_from_disabled(lockstep: Run) -> None:
 
 
 def test_command_applies_over_the_interval_of_its_sample(lockstep: Run) -> None:
-    """Section 5.1.3: the plant applies the command answering k from t_k over the whole interval
-    [t_k, t_k+1) (zero-order hold): the plant's record of sample k (plant.npz u1_v, u2_v) holds
-    the values of the command answering k, and the answer to sample 0 (ACTIVE, +1 V, from
-    rest) has moved the rod by sample 1. This run uses the plant's defaults."""
+    """Section 5.1.3: the plant applies the command answering k from t_(k+d) over the whole
+    interval [t_(k+d), t_(k+d+1)) (zero-order hold), d the rig's command delay in samples
+    (plant.json rig.command_delay_samples; 0 on the ideal rig, 1 on the default realistic rig):
+    the plant's record of sample k+d (plant.npz u1_v, u2_v) holds the values of the command
+    answering k, and the answer to sample 0 (ACTIVE, +1 V, from rest) has moved the rod by
+    sample d+1. This run uses the plant's defaults."""
     acted = dict(actuated_commands(lockstep))
+    d = int(lockstep.result["rig"]["command_delay_samples"])
     z = lockstep.npz
     codec = lockstep.link.codec
     wrong = []
     for k in range(0, 80):
-        d = codec.decode(0x110, bytes.fromhex(acted[k]))
-        if (z["u1_v"][k], z["u2_v"][k]) != (d.values["u1_v"], d.values["u2_v"]):
+        dec = codec.decode(0x110, bytes.fromhex(acted[k]))
+        if (z["u1_v"][k + d], z["u2_v"][k + d]) != (dec.values["u1_v"], dec.values["u2_v"]):
             wrong.append(
                 (
                     k,
-                    (float(z["u1_v"][k]), float(z["u2_v"][k])),
-                    (d.values["u1_v"], d.values["u2_v"]),
+                    (float(z["u1_v"][k + d]), float(z["u2_v"][k + d])),
+                    (dec.values["u1_v"], dec.values["u2_v"]),
                 )
             )
-    assert wrong == [], "(k, applied over [t_k, t_k+1), the command answering k)"
+    assert wrong == [], "(k, applied over [t_k+d, t_k+d+1), the command answering k)"
+    for k in range(d):  # before the first command arrives at the valve: nothing acts
+        assert (z["u1_v"][k], z["u2_v"][k]) == (0.0, 0.0), k
     y = ys(lockstep)
-    assert y[1] > y[0], "the command answering 0 applies over [t0, t1)"
+    assert y[d + 1] > y[d], "the command answering 0 applies over [t_d, t_d+1)"
 
 
 def test_hold_centres_the_spool(lockstep: Run) -> None:

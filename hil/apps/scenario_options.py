@@ -11,7 +11,7 @@ import dataclasses
 from controller.controllers import ControllerConfig
 from controller.observer import DISCRETISATIONS
 from controller.trajectory import parse_trajectory
-from hil.cli.options import add_nominal_plant_option
+from hil.apps.options import add_nominal_plant_option
 from hil.core.config import load_plant_params, scaled
 from hil.core.rig import add_rig_options, rig_from_args, rig_sets_valves, with_valves
 from hil.core.scenario import DEFAULT_RATE_HZ, PAPER_DURATION_S, Scenario

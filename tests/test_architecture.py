@@ -1,0 +1,70 @@
+"""The controller application carries the controller only (issue 11): measured on the real
+process with ``python -X importtime``, which sees what import-linter cannot (a package's
+``__init__`` that loads more than the module asked for, an import done at run time)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+# what must never be loaded by the binary that moves to a real rig
+FORBIDDEN = (
+    "matplotlib",
+    "plant_emulator.model",
+    "plant_emulator.integrator",
+    "plant_emulator.kernels",
+    "hil.analysis",
+    "hil.orchestration",
+    "hil.nodes.plant",
+    "hil.apps.plant",
+    "hil.faults.plant",
+    "dask",
+    "pyarrow",
+)
+
+
+def imported_modules(*args: str) -> set[str]:
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    names = set()
+    for line in proc.stderr.splitlines():
+        if line.startswith("import time:") and "|" in line:
+            names.add(line.rsplit("|", 1)[1].strip())
+    return names
+
+
+def forbidden_in(names: set[str]) -> list[str]:
+    return sorted(n for n in names if any(n == f or n.startswith(f + ".") for f in FORBIDDEN))
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("-m", "hil", "controller", "--help"),
+        (
+            "-c",
+            "import sys; from hil.cli import controller_main; sys.argv[1:] = ['--help']; "
+            "controller_main()",
+        ),
+    ],
+    ids=["hil controller --help", "hil-controller --help"],
+)
+def test_controller_application_imports_no_rig_no_analysis(args: tuple[str, ...]) -> None:
+    names = imported_modules(*args)
+    assert "hil.nodes.controller" in names  # the measurement sees the controller's modules
+    assert forbidden_in(names) == []
+
+
+def test_the_check_sees_the_emulator() -> None:
+    """The same measurement on ``hil plant --help`` finds the plant's dynamics: the check can fail."""
+    names = imported_modules("-m", "hil", "plant", "--help")
+    assert "plant_emulator.model" in forbidden_in(
+        names
+    ) or "plant_emulator.kernels" in forbidden_in(names)
