@@ -788,7 +788,10 @@ def warm_worker(study: Study, controllers: Sequence[str]) -> float:
     scenario, kwargs = study.inputs(study.draw(0), 0)
     short = dataclasses.replace(scenario, duration_s=5.0 / scenario.rate_hz)
     for name in controllers:
-        simulate(name, short, study.config, **kwargs)
+        try:
+            simulate(name, short, study.config, **kwargs)
+        except Exception:  # warming is an optimisation: a failing run is reported by its row
+            continue
     _WARMED.add(key)
     return time.perf_counter() - t0
 

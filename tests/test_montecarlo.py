@@ -181,6 +181,8 @@ def test_a_failing_run_is_a_failed_row(tmp_path: Path, monkeypatch: pytest.Monke
     calls = {"n": 0}
 
     def flaky(name: str, scenario: Scenario, config: ControllerConfig, **kw: Any) -> Any:
+        if scenario.duration_s < 0.01:  # a worker's warm-up (5 samples), if it has not warmed yet
+            return real(name, scenario, config, **kw)
         calls["n"] += 1
         if calls["n"] == 2:
             raise FloatingPointError("boom")
@@ -277,7 +279,7 @@ def test_study_file_and_precedence(tmp_path: Path) -> None:
         "[vary]\nmass_kg = 'normal:sigma=5%'\ndisturbance.d1_amp_mps2 = 'uniform:0,4'\n"
         "rig.prv_time_constant_s = 'uniform:-50%,+50%'\n"
     )
-    parser = build_parser()
+    parser = build_parser("montecarlo")
     args = parser.parse_args(["montecarlo", "--study", str(path), "--duration-s", "2"])
     study, names, variants = mc.study_from_args(args)
     assert (study.seed, variants, names) == (7, 5, ["ofdesc"])

@@ -308,7 +308,7 @@ def test_lockstep_with_the_realistic_rig_equals_offline(tmp_path: Path) -> None:
     from hil.apps.scenario_options import scenario_from_args
     from hil.cli import build_parser
 
-    args = build_parser().parse_args(["sim", "--rig", "realistic", "--duration-s", "1.0"])
+    args = build_parser("sim").parse_args(["sim", "--rig", "realistic", "--duration-s", "1.0"])
     sc, cfg = scenario_from_args(args)
     ref = controller_metrics(
         simulate("ofdesc", sc, cfg, quantisation=ProfileResolution("default").quantisation())

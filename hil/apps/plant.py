@@ -137,6 +137,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
                 "compile_s": warm,
             }
         )
+        result["log"], result["log_frames"] = None, 0  # documented entries, also with --no-log
         if log_path is not None:
             result["log"] = str(log_path)
             result["log_frames"] = port.close_log()

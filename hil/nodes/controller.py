@@ -187,6 +187,7 @@ class ControllerNode:
         self._position_names = {m.name for m in codec.messages("position")}
         self.last_sample: int | None = None
         self.k = -1  # unwrapped index of the last answered sample
+        self._first_k: int | None = None  # the first sample seen: --duration-s counts from it
         self._last_frames: list[Frame] = []
         self.state = "INIT"
         self.fault_reason = ""
@@ -215,7 +216,13 @@ class ControllerNode:
 
     @property
     def done(self) -> bool:
-        return self.samples is not None and self.k >= self.samples - 1
+        # counted from the first sample seen, not from k = 0: a plant may start its counter
+        # anywhere (protocol, section 2.2), e.g. just before the wrap
+        return (
+            self.samples is not None
+            and self._first_k is not None
+            and self.k - self._first_k >= self.samples - 1
+        )
 
     # ----------------------------------------------------------------- faults
     def _reject(self, reason: str, detail: str) -> None:
@@ -357,6 +364,8 @@ class ControllerNode:
         else:
             d = 1
             k = sample
+            if self._first_k is None:
+                self._first_k = k
         if not self._plausible(y_m, d, k, t_rx_ns):
             return []
         self._last_valid_ns = t_rx_ns

@@ -253,13 +253,22 @@ class PlantEmulator:
         self.first_seen.setdefault(f"rejected_{reason}", self.k * self.period_s)
         self.log.event(f"rejected {reason}", detail)
 
-    def on_frame(self, frame: Frame, t_rel_s: float, can_answer: bool = True) -> None:
+    def on_frame(
+        self,
+        frame: Frame,
+        t_rel_s: float,
+        can_answer: bool = True,
+        newest_sent_k: int | None = None,
+    ) -> None:
         """A received frame, ``t_rel_s`` after the current sample's deadline.
 
         Every frame is classified; only a valid, trusted, fresh command moves the valves. A
         command counts as the answer to sample k only if ``can_answer``: it arrived after the
         sensor frame of k went out (an unsolicited safe command a controller sends on its own
-        timeout may carry the number of a sample not sent yet: it acts, it answers nothing).
+        timeout may carry the number of a sample not sent yet). ``newest_sent_k`` is the newest
+        sample whose sensor frame had gone out when this frame arrived (default: the current
+        one): a command for a newer sample is from the future and rejected ``future_sample``, as
+        it was when it arrived, even if it is only processed after that sample went out.
         """
         try:
             part = self.codec.decode(*frame)
@@ -316,8 +325,12 @@ class PlantEmulator:
             return
         current = self.k % 65536
         age = sample_delta(current, cmd.sample)  # 0: answers this sample, > 0: late
-        if age < 0:
-            self._reject("future_sample", f"command for sample {cmd.sample} during {current}")
+        newest = self.k if newest_sent_k is None else newest_sent_k
+        if age < 0 or sample_delta(newest % 65536, cmd.sample) < 0:
+            self._reject(
+                "future_sample",
+                f"command for sample {cmd.sample} arrived when {newest % 65536} was the newest sent",
+            )
             return
         if age > self.safety.max_command_age:
             self._reject("stale_command", f"command for sample {cmd.sample} is {age} samples old")
@@ -731,10 +744,12 @@ def _take(emu: PlantEmulator, got: tuple[Frame, int], deadline_ns: int | None) -
     frame, t_rx = got
     k = emu.k
     if deadline_ns is None:  # between samples: in force from the next interval's start
-        emu.on_frame(frame, 0.0, can_answer=False)
+        emu.on_frame(frame, 0.0, can_answer=False, newest_sent_k=k - 1)
         return
     sent = k < emu.n and emu.sensor_tx_ns[k] != 0 and t_rx >= emu.sensor_tx_ns[k]
-    emu.on_frame(frame, (t_rx - deadline_ns) / NS, can_answer=sent)
+    emu.on_frame(
+        frame, (t_rx - deadline_ns) / NS, can_answer=sent, newest_sent_k=k if sent else k - 1
+    )
     if emu.has_answer() and emu.cmd_rx_ns[k] == 0:
         emu.cmd_rx_ns[k] = t_rx
 

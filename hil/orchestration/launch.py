@@ -135,6 +135,8 @@ def run_one(
         str(ControllerSafety().position_timeout_s) if args.mode == "realtime" else "10",
         *common,
     ]
+    if getattr(args, "nominal_plant", None):
+        ctrl_cmd += ["--nominal-plant", args.nominal_plant]
     if args.controller_cpus:
         ctrl_cmd += ["--cpus", args.controller_cpus]
     plant_cmd = [
@@ -146,8 +148,14 @@ def run_one(
         str(sub),
         "--plant",
         args.plant,
-        "--pump-flow-lpm",
-        str(args.pump_flow_lpm),
+        "--plant-params",
+        getattr(args, "plant_params", "paper"),
+        *(f"--plant-scale={item}" for item in getattr(args, "plant_scale", [])),
+        *(
+            ["--pump-flow-lpm", str(args.pump_flow_lpm)]
+            if getattr(args, "pump_flow_lpm", None) is not None
+            else []
+        ),
         "--max-step-s",
         str(args.max_step_s),
         "--initial-supply-bar",

@@ -47,7 +47,6 @@ PLANT_NPZ_KEYS = {
     "ps_pa",
     "x3_mps2",
     "x3_rate_mps3",
-    "lumped_x4_mps3",
     "d1_mps2",
     "d2_mps3",
     "supply_flow_m3ps",
