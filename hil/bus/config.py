@@ -254,7 +254,7 @@ def add_bus_options(p: Any) -> None:
     g.add_argument(
         "-i",
         "--interface",
-        default=os.environ.get("HIL_INTERFACE"),
+        default=None,  # python-can resolves CAN_INTERFACE and its config files
         help="python-can interface: socketcan, hil_local, udp_multicast, virtual, pcan, kvaser, "
         "... (default: CAN_INTERFACE or config file, else socketcan on vcan0 where it exists, "
         "else hil_local). hil_local is host-local (AF_UNIX sockets, nobody else can reach it) "

@@ -403,7 +403,7 @@ class LocalBus(BusABC):
                 self._joins = joins
             self._rescan()
             join = HEADER.pack(VERSION, F_CONTROL, 0, CTRL_JOIN, time.time())
-            self._deliver(join, None)
+            self._announce(join)
         except BaseException:
             self._close_socket()
             raise
@@ -577,6 +577,11 @@ class LocalBus(BusABC):
             if len(data) > 8:
                 raise can.CanOperationError(f"classic CAN frame with {len(data)} bytes (max 8)")
             datagram = HEADER.pack(VERSION, flags, len(data), arb, time.time()) + data
+        self._send_datagram(datagram, timeout)
+
+    def _send_datagram(self, datagram: bytes, timeout: float | None) -> None:
+        """One frame's datagram to every peer (and to this bus if it receives its own), never blocking
+        here; peers whose buffer is full are retried by :meth:`_full` within ``timeout``."""
         sendto = self._sendto
         full: list[str] | None = None
         for peer in self._peers:
@@ -647,7 +652,7 @@ class LocalBus(BusABC):
                     "frame dropped for them"
                 )
 
-    def _deliver(self, datagram: bytes, timeout: float | None) -> None:
+    def _announce(self, datagram: bytes) -> None:
         """A control datagram to every peer (the join); failures only update the peer list."""
         for peer in self._peers:
             try:
@@ -841,23 +846,7 @@ class LocalBus(BusABC):
         if len(data) > 8:
             raise can.CanOperationError(f"classic CAN frame with {len(data)} bytes (max 8)")
         datagram = HEADER.pack(VERSION, flags, len(data), arbitration_id, time.time()) + data
-        sendto = self._sendto
-        full: list[str] | None = None
-        for peer in self._peers:
-            try:
-                sendto(datagram, MSG_DONTWAIT, peer)
-            except BlockingIOError:
-                full = [*full, peer] if full else [peer]
-            except OSError as exc:
-                self._peer_failed(peer, exc)
-        if self.receive_own_messages:
-            try:
-                sendto(datagram, MSG_DONTWAIT, self.path)
-            except BlockingIOError:
-                full = [*full, self.path] if full else [self.path]
-        self.frames_sent += 1
-        if full:
-            self._full(datagram, full, None)
+        self._send_datagram(datagram, None)
 
     def recv_frame(self, timeout: float | None) -> tuple[int, bytes, bool, float] | Message | None:
         """The next frame without building a ``Message`` for the common case: a classic data

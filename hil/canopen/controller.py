@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -37,6 +36,7 @@ from hil.canopen.profile import NetworkProfile, load_network_profile
 from hil.core.clock import NS
 from hil.core.errors import BusError, HilError
 from hil.core.scenario import Scenario
+from hil.core.signals import StopFlag
 from hil.nodes.controller import Recording
 from hil.wire.canbits import frame_bits
 from plant_emulator.errors import InvalidInput
@@ -204,19 +204,6 @@ def bus_load(frames: Sequence[tuple[int, bytes]], seconds: float, bitrate: int) 
 # --------------------------------------------------------------------------- command line
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.flag = False
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, self._set)
-
-    def _set(self, *_: object) -> None:
-        self.flag = True
-
-    def __call__(self) -> bool:
-        return self.flag
-
-
 def add_options(p: argparse.ArgumentParser) -> None:
     from hil.apps.scenario_options import add_scenario_options
     from hil.bus.config import add_bus_options
@@ -280,7 +267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     add_options(p)
     args = p.parse_args(argv)
-    stop = _Stop()
+    stop = StopFlag()
     from hil.apps.scenario_options import scenario_from_args
 
     try:

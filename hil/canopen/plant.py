@@ -32,7 +32,6 @@ import argparse
 import dataclasses
 import json
 import math
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -53,6 +52,7 @@ from hil.core.clock import NS, Clock, MonotonicClock
 from hil.core.errors import BusError, HilError
 from hil.core.records import PlantRecorder
 from hil.core.scenario import Scenario
+from hil.core.signals import StopFlag
 from hil.nodes.plant import warm_up
 from hil.nodes.supervision import Counters
 from hil.wire.types import Frame
@@ -482,19 +482,6 @@ def add_options(p: argparse.ArgumentParser) -> None:
     add_bus_options(p)
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.flag = False
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, self._set)
-
-    def _set(self, *_: object) -> None:
-        self.flag = True
-
-    def __call__(self) -> bool:
-        return self.flag
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m hil.canopen.plant",
@@ -504,7 +491,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     add_options(p)
     args = p.parse_args(argv)
-    stop = _Stop()
+    stop = StopFlag()
     try:
         from hil.apps.scenario_options import scenario_from_args
         from hil.bus.config import bus_config_from_args

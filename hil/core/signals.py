@@ -17,3 +17,7 @@ class StopFlag:
 
     def _set(self, *_: object) -> None:
         self.stop = True
+
+    def __call__(self) -> bool:
+        """True once told to stop: the flag as a ``stop()`` callable for the runners."""
+        return self.stop

@@ -390,8 +390,14 @@ def _wait_line(proc: subprocess.Popen[str], prefix: str, timeout_s: float, what:
             raise BusError(f"floor {what} process: {state}. {err}".strip())
 
 
-def _stop(proc: subprocess.Popen[str] | None) -> None:
+def _stop(proc: subprocess.Popen[str] | None, grace_s: float = 2.0) -> None:
+    """Let a child finish on its own (it ends after its last line, closing its bus, which on
+    hil_local removes the channel's files), then SIGTERM, then kill. A SIGTERM sent at once
+    could land in the middle of that clean-up and leave the channel's ``.joins`` behind."""
     if proc is None or proc.poll() is not None:
+        return
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(grace_s)
         return
     proc.send_signal(signal.SIGTERM)
     try:
