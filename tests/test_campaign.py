@@ -418,15 +418,6 @@ def test_a_short_lockstep_campaign_recovers_losses_exactly(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="node defects (see the campaign report): after a CRC error the controller's "
-    "byte-identical answers to retransmissions are REPEATED and never rebuild the emulator's "
-    "trust (it gives up after 30 s); the retransmission timeout, 5 x a smoothed round trip "
-    "that includes the retransmission waits, grows without bound under 10 % loss until the "
-    "controller's 10 s lockstep timeout puts it in FAULT and the emulator gives up; the "
-    "controller does not answer an implausible position, so its retransmissions end in FAULT",
-)
 def test_lockstep_campaign_recovers_corruption_heavy_loss_and_a_spike(tmp_path: Path) -> None:
     _, rows = _campaign(tmp_path, "crc_corrupt,loss_10pct,sensor_spike")
     assert [r["verdict"] for r in rows] == ["pass"] * 4, [(r["fault"], r["reasons"]) for r in rows]

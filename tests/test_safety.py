@@ -304,13 +304,23 @@ def test_frozen_sensor_is_detected_while_the_reference_moves() -> None:
 
 
 def test_implausible_jumps_are_not_used_and_fault_when_persistent() -> None:
+    """A spike is not used: the sample is answered as if the sensor had reported the linear
+    prediction (the controller coasts); persistent spikes are a FAULT."""
     node, tx = _node(max_innovation_m=1e-3, implausible_to_fault=3), codec()
+    twin = _node(max_innovation_m=1e-3, implausible_to_fault=3)
     traj = Sine()
+    ys = [traj.reference(k * 1e-3)[0] for k in range(20)]
     for k in range(20):
-        node.on_frame(_pos(tx, k, traj.reference(k * 1e-3)[0]), 0)
-    u_before = node.controller.u1_v
-    assert node.on_frame(_pos(tx, 20, 0.05), 0) == []  # a 45 mm spike: not used, no answer
-    assert node.controller.u1_v == u_before and node.state == "ACTIVE"
+        node.on_frame(_pos(tx, k, ys[k]), 0)
+        twin.on_frame(_pos(tx, k, ys[k]), 0)
+    last, prev = node._last_y, node._prev_y  # the positions as decoded
+    assert last is not None and prev is not None
+    predicted = last + (last - prev)
+    spiked = node.on_frame(_pos(tx, 20, 0.05), 0)  # a 45 mm spike
+    clean = twin.on_frame(_pos(tx, 20, predicted), 0)
+    assert spiked and _decode_cmd(spiked) == _decode_cmd(clean)  # answered with the prediction
+    assert node.counters.get("rejected_implausible_position") == 1
+    assert node.counters.get("coasted_samples") == 1 and node.state == "ACTIVE"
     for k in (21, 22):
         node.on_frame(_pos(tx, k, 0.06), 0)
     assert node.state == "FAULT"

@@ -189,6 +189,8 @@ class ControllerNode:
         self.k = -1  # unwrapped index of the last answered sample
         self._first_k: int | None = None  # the first sample seen: --duration-s counts from it
         self._last_frames: list[Frame] = []
+        self._last_command: ValveCommand | None = None  # what _last_frames carry
+        self._coast_y_m: float | None = None  # the prediction standing in for a rejected y
         self.state = "INIT"
         self.fault_reason = ""
         self.first_seen: dict[str, float] = {}  # scenario time each kind of event first happened
@@ -355,8 +357,10 @@ class ControllerNode:
         y_m = fields["position_m"]
         if self.last_sample is not None:
             d = sample_delta(sample, self.last_sample)
-            if d == 0:  # the emulator repeated a sample we answered: answer it again
-                self.counters.add("repeated_samples")
+            if d == 0:  # the emulator repeated a sample we answered: answer it again, the same
+                self.counters.add("repeated_samples")  # values with fresh alive counters (2.1)
+                if self._last_command is not None:
+                    self._last_frames = encode_command(self.codec, self._last_command)
                 return list(self._last_frames)
             if d > 1:
                 self.counters.add("skipped_samples", d - 1)
@@ -367,7 +371,14 @@ class ControllerNode:
             if self._first_k is None:
                 self._first_k = k
         if not self._plausible(y_m, d, k, t_rx_ns):
-            return []
+            if self.state == "FAULT" or self._coast_y_m is None:
+                return []
+            # coast: the prediction stands in for the rejected measurement and the sample is
+            # answered (in lockstep a silence would only bring the same sample back)
+            self.counters.add("coasted_samples")
+            if d > 1:
+                self.controller.coast(self._coast_y_m, d - 1)
+            return self._answer(k, sample, self._coast_y_m, t_rx_ns)
         self._last_valid_ns = t_rx_ns
         if self.state == "FAULT":
             return self._in_fault(k, sample, y_m, t_rx_ns)
@@ -376,8 +387,10 @@ class ControllerNode:
         return self._answer(k, sample, y_m, t_rx_ns)
 
     def _plausible(self, y: float, d: int, k: int, t_ns: int) -> bool:
-        """Freeze and jump checks of the sensor; False: do not use this sample."""
+        """Freeze and jump checks of the sensor; False: do not use this sample (then
+        ``_coast_y_m`` is the prediction to use instead, None if there is none)."""
         s = self.safety
+        self._coast_y_m = None
         if self._last_y is not None and y == self._last_y:
             self._same_count += d
         else:
@@ -399,6 +412,7 @@ class ControllerNode:
             )
         if self._last_y is not None and self._prev_y is not None and self.state == "ACTIVE":
             predicted = self._last_y + (self._last_y - self._prev_y) * d
+            self._coast_y_m = predicted
             if abs(y - predicted) > s.max_innovation_m:
                 self._implausible += 1
                 self._reject(
@@ -408,6 +422,8 @@ class ControllerNode:
                 if self._implausible >= s.implausible_to_fault:
                     self._fault(t_ns, f"{self._implausible} implausible positions in a row")
                     self._prev_y, self._last_y = self._last_y, y
+                else:  # the history goes on with the prediction the sample is answered with
+                    self._prev_y, self._last_y = self._last_y, predicted
                 return False
         self._implausible = 0
         self._prev_y, self._last_y = self._last_y, y
@@ -427,6 +443,9 @@ class ControllerNode:
             self.last_sample, self.k = sample, k
             frames = self._safe_frames(sample)
             self._last_frames = frames
+            self._last_command = ValveCommand(
+                sample % 65536, 0.0, self.controller.model.u2_min_v, Mode.HOLD
+            )
             self.answered += 1  # answered, with the safe command
             self.answered_safe += 1
             self._post = (
@@ -473,6 +492,8 @@ class ControllerNode:
             self.state = "HOLD"
         self.last_sample, self.k = sample, k
         self._last_frames = frames
+        mode = Mode.ACTIVE if self.state == "ACTIVE" else Mode.HOLD
+        self._last_command = ValveCommand(sample % 65536, u1, u2, mode)
         self.answered += 1
         if self.state == "ACTIVE":
             self.answered_active += 1

@@ -795,6 +795,7 @@ def _wait_lockstep(
     resend_ns = max(round(settings.lockstep_timeout_s * NS), round(5 * emu.lockstep_rt_ns))
     give_up = t_sent_ns + round(settings.lockstep_give_up_s * NS)
     resend_at = t_sent_ns + resend_ns
+    retransmitted = False  # Karn: a retransmitted sample's round trip is ambiguous, not measured
     while not emu.has_answer() and not stop():
         now = clock.now_ns()
         if now >= give_up:
@@ -814,6 +815,7 @@ def _wait_lockstep(
                 del repeats[next(iter(repeats))]
             for f in emu.retransmit_frames():
                 send(f)
+            retransmitted = True
             resend_at = now + resend_ns
             continue
         got = recv(min(0.05, (min(resend_at, give_up) - now) / NS))
@@ -822,10 +824,11 @@ def _wait_lockstep(
             emu.on_frame(frame, 0.0)
             if emu.has_answer():
                 emu.cmd_rx_ns[k] = t_rx
-                rt = t_rx - t_sent_ns
-                emu.lockstep_rt_ns = (
-                    rt if not emu.lockstep_rt_ns else (0.9 * emu.lockstep_rt_ns + 0.1 * rt)
-                )
+                if not retransmitted:  # else the wait for the retransmission would feed the
+                    rt = t_rx - t_sent_ns  # timeout, which would then grow without bound
+                    emu.lockstep_rt_ns = (
+                        rt if not emu.lockstep_rt_ns else (0.9 * emu.lockstep_rt_ns + 0.1 * rt)
+                    )
 
 
 def warm_up(codec: Any = None) -> float:

@@ -51,13 +51,13 @@ def test_scenarios_ran(controllers: dict[str, Run]) -> None:
 
 def test_controller_frames_follow_the_sender_rules(ctrl: Run, ctrl_timeout: Run) -> None:
     """Sections 1.1, 2, 2.1: DLC, CRC, ranges, alive counters +1 per message and transmission
-    (a byte-identical repeat of an answer, section 4, aside)."""
+    (the answers to repeated samples too: section 4)."""
     for run in (ctrl, ctrl_timeout):
         link = run.link
         frames = [f for f in link.frames if f.direction == "rx"]
         assert len(frames) > 50
         assert (
-            sender_rule_violations(frames, link.codec, CONTROLLER_IDS, repeats_allowed=True) == []
+            sender_rule_violations(frames, link.codec, CONTROLLER_IDS) == []
         )
 
 
@@ -125,14 +125,21 @@ def test_status_frames_every_10th_sample(ctrl: Run) -> None:
     assert 4 in per and 0 not in per, "k % 10 of the unwrapped k, not of the counter"
 
 
-def test_repeated_sample_answered_again_byte_identical(ctrl: Run) -> None:
+def test_repeated_sample_answered_again_with_a_fresh_alive_counter(ctrl: Run) -> None:
     """Section 4: the same counter with a different alive counter (a retransmission) is
-    answered again with the byte-identical frame(s) of its first answer."""
+    answered again: the same sample counter and values as the first answer, the next alive
+    counter (a byte-identical repeat would be REPEATED at the plant and never rebuild a trust
+    that a lost or corrupted first answer broke)."""
     for key in ("repeat", "repeat_status"):
         ph = ctrl.phase("inputs")[key]
-        first = [f.data for f in commands(ph["first"])]
-        again = [f.data for f in commands(ph["again"])]
-        assert len(first) == 1 and again == first, key
+        first = [f.decoded for f in commands(ph["first"])]
+        again = [f.decoded for f in commands(ph["again"])]
+        assert len(first) == 1 and len(again) == 1, key
+        a, b = first[0], again[0]
+        assert a is not None and b is not None
+        assert (b.sample, b.values) == (a.sample, a.values), key
+        assert a.alive is not None and b.alive == (a.alive + 1) % 15, key
+        assert b.crc_ok, key
     assert ctrl.result.get("repeated_samples", 0) >= 2
 
 
