@@ -128,3 +128,45 @@ def test_numba_cache_directory_follows_the_source(tmp_path: Path) -> None:
     digest, directory = json.loads(out.stdout)
     assert directory == str(tmp_path / digest)
     assert len(digest) == 16
+
+
+@pytest.mark.skipif(
+    os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="no dispatchers without the JIT"
+)
+def test_the_emulators_warm_up_compiles_every_kernel_its_loop_calls() -> None:
+    """Nothing compiles inside the loop: after ``warm_up`` a run (one switch and several switches
+    per interval, the rig's sensor, both models) adds no type signature to any kernel. On a cold
+    cache a kernel first compiled in the loop stalled sample 0 for 1.7 s (seen in a clean-clone
+    CI run: the foreign controller of the conformance suite gave up)."""
+    from hil.core.scenario import Scenario
+    from hil.nodes import plant as plant_node
+    from hil.wire.codec import Codec
+    from hil.wire.frames import Mode, ValveCommand, encode_command
+    from hil.wire.profile import load_profile
+    from plant_emulator import kernels as plant_kernels
+    from plant_emulator.params import RigParams
+
+    def signatures() -> dict[str, int]:
+        return {
+            name: len(obj.signatures)
+            for name, obj in vars(plant_kernels).items()
+            if hasattr(obj, "signatures")
+        }
+
+    codec = Codec(load_profile("default"))
+    plant_node.warm_up(codec)
+    before = signatures()
+    for plant_model in ("physical", "reduced"):
+        rig = RigParams(
+            u1_delay_samples=1, u2_delay_samples=1, sensor_noise_m=1e-7, sensor_quantum_m=1e-6
+        )
+        emu = plant_node.PlantEmulator(
+            Scenario(duration_s=0.01, plant_model=plant_model, rig=rig), codec
+        )
+        tx = Codec(load_profile("default"))
+        for k in range(6):
+            emu.sensor_frames()
+            frames = encode_command(tx, ValveCommand(k, 0.1 * (k + 1), 2.0, Mode.ACTIVE))
+            emu.on_frame(frames[0], 2e-4 * (k % 3))  # mid-interval switches too
+            emu.finish_interval()
+    assert signatures() == before

@@ -59,7 +59,7 @@ from plant_emulator import kernels as plant_kernels
 from plant_emulator.errors import ParameterError
 from plant_emulator.hydraulics import params_array
 from plant_emulator.jit import direct
-from plant_emulator.model import N_POWER, POWER_INDEX
+from plant_emulator.model import N_POWER, PHYSICAL, POWER_INDEX, REDUCED
 from plant_emulator.params import PlantParams
 
 __all__ = ["Counters", "PlantEmulator", "PlantRunSettings", "ValveSafety", "run_plant"]
@@ -839,9 +839,26 @@ def warm_up(codec: Any = None) -> float:
     t0 = time.perf_counter()
     p = params_array(PlantParams())
     energy = np.zeros(plant_kernels.N_POWER)
-    for model in (plant_kernels.PHYSICAL_ID, plant_kernels.REDUCED_ID):
-        x = np.array([0.0, 0.0, 1.6e6, 3.4e6, 5e6][: 5 if model == 0 else 4])
-        plant_kernels.advance_substeps(model, 0.0, 0, 1, x, 0.1, 2.0, p, 1e-4, energy)
+    # every kernel of the loop with the argument types of the loop (numba compiles per type
+    # signature: a kernel first called inside the loop compiled there, 1.7 s on a cold cache)
+    for model in (PHYSICAL, REDUCED):
+        x = np.array(model.initial_state(PlantParams(), 5e6, 0.0), dtype=np.float64)
+        mid = model.model_id
+        plant_kernels.advance_substeps(mid, 0.0, 0, 1, x, 0.1, 2.0, p, 1e-4, energy)
+        rec_t, rec_x, rec_u = (
+            np.full(2, np.nan),
+            np.full((2, x.shape[0]), np.nan),
+            np.full((2, 2), np.nan),
+        )
+        plant_kernels.advance_interval2(
+            mid, 0, 0.0, 2, x, 1, 0.1, 2.0, 0.2, 2.0, p, 1e-4, energy, rec_t, rec_x, rec_u
+        )
+        bounds, u1s, u2s = np.zeros(8, dtype=np.int64), np.zeros(8), np.zeros(8)
+        bounds[1] = 1
+        plant_kernels.advance_interval(
+            mid, 1, 2e-4, 2, x, bounds, u1s, u2s, 2, p, 1e-4, energy, rec_t, rec_x, rec_u
+        )
+    plant_kernels.sensor_reading(0.0, 0, 1e-7, 1e-6, 1)
     frame_bits(0x100, bytes(8))
     frame_bits_many([(0x100, bytes(8), False)])
     if codec is not None:
