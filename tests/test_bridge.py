@@ -115,7 +115,11 @@ def test_controller_node_answers_each_sample_once_and_repeats_on_resend() -> Non
     assert len(cmds) == 1
     (f0_again,) = encode_position(sensor, PositionSample(0, 0.0))  # a retransmission
     again = node.on_frame(f0_again, 1)
-    assert again == cmds and node.counters.get("repeated_samples") == 1
+    rx = Codec(load_profile("default"))
+    first, second = rx.decode(*cmds[0]), rx.decode(*again[0])  # decode: E2E state moves on
+    assert (second.sample, second.fields) == (first.sample, first.fields)  # the same answer...
+    assert second.alive == (first.alive + 1) % 15  # ... with the next alive counter
+    assert node.counters.get("repeated_samples") == 1
     assert node.answered == 1
     (f3,) = encode_position(sensor, PositionSample(3, 0.0005))
     node.on_frame(f3, 2)
