@@ -77,8 +77,18 @@ def test_lockstep_across_processes_equals_sim(tmp_path: Path) -> None:
     """Both entry points on hil_local, lockstep: the emulator's record equals hil sim --rig sync
     with the CANopen wire's resolution, sample for sample."""
     channel = f"canopen-ls-{secrets.token_hex(4)}"
-    bus = ["--interface", "hil_local", "--channel", channel]
-    common = ["--timing", "lockstep", "--duration-s", "0.5"]
+    lockstep_across_processes_equals_sim(
+        tmp_path, ["--interface", "hil_local", "--channel", channel]
+    )
+
+
+def lockstep_across_processes_equals_sim(
+    tmp_path: Path, bus: list[str], duration_s: float = 0.5, slow: float = 1.0
+) -> None:
+    """The two CANopen entry points as processes on ``bus`` (python-can options), lockstep;
+    asserts their records against hil sim --rig sync (also run on vcan0 in tests/socketcan)."""
+    samples = round(duration_s * 1000)
+    common = ["--timing", "lockstep", "--duration-s", f"{duration_s:g}"]
     plant = subprocess.Popen(
         [
             sys.executable,
@@ -91,7 +101,7 @@ def test_lockstep_across_processes_equals_sim(tmp_path: Path) -> None:
             "--done-idle-s",
             "0.5",
             "--max-wall-s",
-            "120",
+            f"{120 * slow:g}",
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
@@ -109,19 +119,20 @@ def test_lockstep_across_processes_equals_sim(tmp_path: Path) -> None:
             *common,
             "--out",
             str(tmp_path / "ctrl"),
-            timeout=180,
+            timeout=180 * slow,
         )
     finally:
-        _, plant_err = plant.communicate(timeout=60)
+        _, plant_err = plant.communicate(timeout=60 * slow)
     assert ctrl.returncode == 0, ctrl.stderr
     assert plant.returncode == 0, plant_err
     cdoc = json.loads((tmp_path / "ctrl" / "controller.json").read_text())
-    assert cdoc["status"] == "done" and cdoc["samples"] == 500 and cdoc["missing_samples"] == 0
+    assert cdoc["status"] == "done" and cdoc["samples"] == samples
+    assert cdoc["missing_samples"] == 0
     pdoc = json.loads((tmp_path / "plant" / "plant.json").read_text())
     assert pdoc["status"] == "done"
     y = np.load(tmp_path / "plant" / "plant.npz")["y_m"]
     rig = RigParams(u1_delay_samples=1, u2_delay_samples=1)
-    scenario = Scenario(duration_s=0.5, rig=rig)
+    scenario = Scenario(duration_s=duration_s, rig=rig)
     sim = simulate(
         "ofdesc",
         scenario,
