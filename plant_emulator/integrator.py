@@ -9,16 +9,15 @@ accurate as the state itself.
 
 from __future__ import annotations
 
-import math
 from collections.abc import MutableSequence, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from plant_emulator import kernels
-from plant_emulator.errors import ParameterError
 from plant_emulator.hydraulics import params_array
 from plant_emulator.model import Input, PlantModel, State
+from plant_emulator.params import DEFAULT_MAX_STEP_S as DEFAULT_MAX_STEP_S
+from plant_emulator.params import IntegratorSettings as IntegratorSettings
 from plant_emulator.params import PlantParams
 
 #: Default integrator step: 1e-4 s, ten RK4 sub-steps per 1 ms sample. On the paper's scenario
@@ -27,22 +26,7 @@ from plant_emulator.params import PlantParams
 #: band at full opening with a near-zero pressure drop in the smallest chamber (up to ~4.8e4 1/s,
 #: RK4 limit ~5.8e-5 s): it is reached only against an end stop at full opening, where RK4 stays
 #: bounded but the low-pressure chamber is resolved coarsely; use --max-step-s 5e-5 to study that.
-DEFAULT_MAX_STEP_S = 1.0e-4
-
-
-@dataclass(frozen=True)
-class IntegratorSettings:
-    """Sub-stepping of the plant integrator."""
-
-    max_step_s: float = DEFAULT_MAX_STEP_S
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.max_step_s) and self.max_step_s > 0.0):
-            raise ParameterError(f"max_step_s must be finite and > 0, got {self.max_step_s!r}")
-
-    def substeps(self, interval_s: float) -> int:
-        """Number of equal sub-steps that cover ``interval_s`` with steps <= max_step_s."""
-        return max(1, math.ceil(interval_s / self.max_step_s - 1e-9))
+# the settings are plain data (plant_emulator.params), re-exported here
 
 
 def rk4_step(

@@ -241,3 +241,24 @@ class RigParams:
 
 
 IDEAL_RIG = RigParams()
+
+
+#: The plant models by name (plant_emulator.model.MODELS holds them; a test keeps both equal).
+PLANT_MODEL_NAMES = ("physical", "reduced")
+
+DEFAULT_MAX_STEP_S = 1.0e-4
+
+
+@dataclass(frozen=True)
+class IntegratorSettings:
+    """Sub-stepping of the plant integrator."""
+
+    max_step_s: float = DEFAULT_MAX_STEP_S
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_step_s) and self.max_step_s > 0.0):
+            raise ParameterError(f"max_step_s must be finite and > 0, got {self.max_step_s!r}")
+
+    def substeps(self, interval_s: float) -> int:
+        """Number of equal sub-steps that cover ``interval_s`` with steps <= max_step_s."""
+        return max(1, math.ceil(interval_s / self.max_step_s - 1e-9))

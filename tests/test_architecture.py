@@ -53,12 +53,17 @@ def forbidden_in(names: set[str]) -> list[str]:
             "import sys; from hil.cli import controller_main; sys.argv[1:] = ['--help']; "
             "controller_main()",
         ),
+        ("-m", "hil.canopen.controller", "--help"),
     ],
-    ids=["hil controller --help", "hil-controller --help"],
+    ids=[
+        "hil controller --help",
+        "hil-controller --help",
+        "python -m hil.canopen.controller --help",
+    ],
 )
 def test_controller_application_imports_no_rig_no_analysis(args: tuple[str, ...]) -> None:
     names = imported_modules(*args)
-    assert "hil.nodes.controller" in names  # the measurement sees the controller's modules
+    assert "controller.kernels" in names  # the measurement sees the controller's modules
     assert forbidden_in(names) == []
 
 
@@ -68,3 +73,11 @@ def test_the_check_sees_the_emulator() -> None:
     assert "plant_emulator.model" in forbidden_in(
         names
     ) or "plant_emulator.kernels" in forbidden_in(names)
+
+
+def test_the_model_names_without_the_models_are_the_models() -> None:
+    """``Scenario`` validates plant model names without importing the dynamics."""
+    from plant_emulator.model import MODELS
+    from plant_emulator.params import PLANT_MODEL_NAMES
+
+    assert tuple(MODELS) == PLANT_MODEL_NAMES

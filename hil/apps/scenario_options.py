@@ -16,8 +16,7 @@ from hil.core.config import load_plant_params, scaled
 from hil.core.rig import add_rig_options, rig_from_args, rig_sets_valves, with_valves
 from hil.core.scenario import DEFAULT_RATE_HZ, PAPER_DURATION_S, Scenario
 from plant_emulator.errors import ParameterError
-from plant_emulator.integrator import DEFAULT_MAX_STEP_S, IntegratorSettings
-from plant_emulator.params import BAR, LPM, NO_DISTURBANCE
+from plant_emulator.params import BAR, DEFAULT_MAX_STEP_S, LPM, NO_DISTURBANCE, IntegratorSettings
 
 
 def add_scenario_options(

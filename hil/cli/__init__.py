@@ -107,9 +107,43 @@ def setup_logging(level: str) -> None:
     root.propagate = False
 
 
+def _network_profile(argv: Sequence[str]) -> str | None:
+    """The ``--profile`` of ``argv`` if it names a CANopen network profile (``cia408``, or a
+    TOML file with a ``[network]`` table), else None."""
+    value = None
+    for i, word in enumerate(argv):
+        if word == "--profile" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif word.startswith("--profile="):
+            value = word.split("=", 1)[1]
+    if value is None:
+        return None
+    if value == "cia408":
+        return value
+    import tomllib
+    from pathlib import Path
+
+    try:
+        doc = tomllib.loads(Path(value).read_text())
+    except (OSError, ValueError):
+        return None  # not a readable TOML file: the verb's own profile loader reports it
+    return value if "network" in doc else None
+
+
+#: verbs that become a CANopen network's application with a network profile
+CANOPEN_VERBS = {"controller": "hil.canopen.controller", "plant": "hil.canopen.plant"}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verb = _verb(argv)
+    if verb in CANOPEN_VERBS and _network_profile(argv) is not None:
+        # a CANopen network (CiA 408 valves, CiA 406 sensor): its master or its emulator, with
+        # their own options (hil controller --profile cia408 --help)
+        rest = list(argv)
+        rest.remove(verb)
+        module = importlib.import_module(CANOPEN_VERBS[verb])
+        return int(module.main(rest))
     try:
         parser = build_parser(verb)
     except HilError as exc:

@@ -8,15 +8,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controller.trajectory import Sine, Trajectory
 from plant_emulator.errors import ParameterError
-from plant_emulator.integrator import IntegratorSettings
-from plant_emulator.model import MODELS, PlantModel
-from plant_emulator.params import BAR, PlantParams, RigParams
+from plant_emulator.params import BAR, PLANT_MODEL_NAMES, IntegratorSettings, PlantParams, RigParams
+
+if TYPE_CHECKING:
+    from plant_emulator.model import PlantModel
 
 DEFAULT_RATE_HZ = 1000.0
 PAPER_DURATION_S = 10.0
@@ -37,9 +39,9 @@ class Scenario:
     rig: RigParams = field(default_factory=RigParams)  # delays and sensor (ideal by default)
 
     def __post_init__(self) -> None:
-        if self.plant_model not in MODELS:
+        if self.plant_model not in PLANT_MODEL_NAMES:
             raise ParameterError(
-                f"unknown plant model {self.plant_model!r}; choose {sorted(MODELS)}"
+                f"unknown plant model {self.plant_model!r}; choose {sorted(PLANT_MODEL_NAMES)}"
             )
         for name in ("duration_s", "rate_hz", "initial_supply_pressure_pa"):
             v = getattr(self, name)
@@ -58,6 +60,8 @@ class Scenario:
 
     @property
     def model(self) -> PlantModel:
+        from plant_emulator.model import MODELS  # the dynamics only for who steps them
+
         return MODELS[self.plant_model]
 
     def rig_array(self) -> NDArray[np.float64]:

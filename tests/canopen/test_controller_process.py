@@ -82,8 +82,21 @@ def test_lockstep_across_processes_equals_sim(tmp_path: Path) -> None:
     )
 
 
+def test_the_hil_verbs_run_the_network_with_a_network_profile(tmp_path: Path) -> None:
+    """``hil plant --profile cia408`` and ``hil controller --profile cia408`` are the same two
+    applications (the verbs hand a network profile to them)."""
+    channel = f"canopen-verbs-{secrets.token_hex(4)}"
+    lockstep_across_processes_equals_sim(
+        tmp_path, ["--interface", "hil_local", "--channel", channel], duration_s=0.2, via_verbs=True
+    )
+
+
 def lockstep_across_processes_equals_sim(
-    tmp_path: Path, bus: list[str], duration_s: float = 0.5, slow: float = 1.0
+    tmp_path: Path,
+    bus: list[str],
+    duration_s: float = 0.5,
+    slow: float = 1.0,
+    via_verbs: bool = False,
 ) -> None:
     """The two CANopen entry points as processes on ``bus`` (python-can options), lockstep;
     asserts their records against hil sim --rig sync (also run on vcan0 in tests/socketcan)."""
@@ -92,8 +105,11 @@ def lockstep_across_processes_equals_sim(
     plant = subprocess.Popen(
         [
             sys.executable,
-            "-m",
-            "hil.canopen.plant",
+            *(
+                ("-m", "hil", "plant", "--profile", "cia408")
+                if via_verbs
+                else ("-m", "hil.canopen.plant")
+            ),
             *bus,
             *common,
             "--out",
@@ -113,8 +129,11 @@ def lockstep_across_processes_equals_sim(
         assert plant.stdout is not None
         assert plant.stdout.readline().strip() == "HIL-CANOPEN-PLANT-READY"
         ctrl = _py(
-            "-m",
-            "hil.canopen.controller",
+            *(
+                ("-m", "hil", "controller", "--profile", "cia408")
+                if via_verbs
+                else ("-m", "hil.canopen.controller")
+            ),
             *bus,
             *common,
             "--out",
