@@ -30,7 +30,8 @@ class LoopbackLink:
         drop: Callable[[Frame], bool] | None = None,
     ) -> None:
         """``on_sync(n)`` runs before the n-th SYNC reaches the devices (n = 1, 2, ...: fault
-        injection); ``drop(frame)`` True loses a device's frame before the master gets it."""
+        injection); ``drop(frame)`` True loses a frame on the wire, either way (a device's before
+        the master gets it, the master's before the devices get it)."""
         self.rig = rig
         self.on_sync = on_sync
         self.drop = drop
@@ -75,6 +76,9 @@ class LoopbackLink:
             if self.on_sync is not None:
                 self.on_sync(self.syncs)
         self.trace.append((self.t_ns, frame, "master"))
+        if self.drop is not None and self.drop(frame):  # lost on its way to the devices
+            self._deliver(self.rig.poll(self.t_ns))
+            return
         self._deliver(self.rig.on_frame(frame, self.t_ns) + self.rig.poll(self.t_ns))
 
     def recv(self, timeout_s: float) -> tuple[Frame, int] | None:

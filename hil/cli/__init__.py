@@ -131,7 +131,11 @@ def _network_profile(argv: Sequence[str]) -> str | None:
 
 
 #: verbs that become a CANopen network's application with a network profile
-CANOPEN_VERBS = {"controller": "hil.canopen.controller", "plant": "hil.canopen.plant"}
+CANOPEN_VERBS = {
+    "controller": "hil.canopen.controller",
+    "plant": "hil.canopen.plant",
+    "campaign": "hil.canopen.campaign",
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
