@@ -35,9 +35,10 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -n auto
 
-# Only the tests that need a real vcan0 (run inside the VM by .ci/run, or natively on Linux).
+# The tests that need a real vcan0, natively on Linux (the VM stage of .ci/run runs tests/socketcan
+# and the lockstep plant part of the conformance suite: the whole suite is too slow under TCG).
 test-socketcan: $(STAMP)
-	$(BIN)/python -m pytest -m socketcan tests/socketcan -rs
+	$(BIN)/python -m pytest -m socketcan tests/socketcan tests/conformance -rs
 
 # The SocketCAN stage of CI: one qemu VM boot with vcan0 (needs root the first time).
 test-vm: $(STAMP)

@@ -32,9 +32,13 @@ mark() {
     done
 }
 
-step "1. pytest -m socketcan tests/socketcan"
-"$py" -m pytest -p no:cacheprovider -m socketcan tests/socketcan tests/conformance -rs -v \
-    --junitxml="$out/junit.xml"
+# The conformance suite's lockstep plant part over vcan0 (arming, loss and retransmission, every
+# bad-input class): the whole suite did not fit in 15 min of software emulation (its scenarios
+# run one after the other on one vcan0); it runs whole on hil_local in the host stage, and on
+# vcan0 natively with `make test-socketcan`.
+step "1. pytest -m socketcan tests/socketcan tests/conformance/test_plant_lockstep.py"
+"$py" -m pytest -p no:cacheprovider -m socketcan tests/socketcan \
+    tests/conformance/test_plant_lockstep.py -rs -v --junitxml="$out/junit.xml"
 echo $? >"$out/pytest.rc"
 
 step "2. candump -L vcan0 around hil run --mode lockstep --interface socketcan --channel vcan0"

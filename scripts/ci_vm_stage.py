@@ -49,7 +49,8 @@ OUT_REL = Path("out/vm-stage")
 OUT = REPO / OUT_REL
 DBC = REPO / "dbc" / "hil_ehs.dbc"
 
-VM_TIMEOUT_S = 900  # boot + everything in the VM; measured 2.3-2.8 min on 2 cores
+VM_TIMEOUT_S = 1500  # boot + everything in the VM; 2.3-2.8 min on 2 cores before the CANopen
+# and conformance runs were added; the whole conformance suite did not fit in 900 s
 HOST_RUN_TIMEOUT_S = 600
 CONTROLLER = "OFDESC"
 DURATION_S, RATE_HZ = 0.5, 1000  # as in ci_vm_guest.sh (hil run's default rate)
