@@ -796,6 +796,18 @@ def _wait_lockstep(
     give_up = t_sent_ns + round(settings.lockstep_give_up_s * NS)
     resend_at = t_sent_ns + resend_ns
     retransmitted = False  # Karn: a retransmitted sample's round trip is ambiguous, not measured
+
+    def take(got: tuple[Frame, int]) -> None:
+        frame, t_rx = got
+        emu.on_frame(frame, 0.0)
+        if emu.has_answer():
+            emu.cmd_rx_ns[k] = t_rx
+            if not retransmitted:  # else the wait for the retransmission would feed the
+                rt = t_rx - t_sent_ns  # timeout, which would then grow without bound
+                emu.lockstep_rt_ns = (
+                    rt if not emu.lockstep_rt_ns else (0.9 * emu.lockstep_rt_ns + 0.1 * rt)
+                )
+
     while not emu.has_answer() and not stop():
         now = clock.now_ns()
         if now >= give_up:
@@ -805,6 +817,10 @@ def _wait_lockstep(
                 "controller running on the same bus, profile and rate?"
             )
         if now >= resend_at:
+            got = recv(0.0)
+            if got is not None:  # woke late: what arrived in the meantime first (an answer
+                take(got)  # waiting in the socket is no reason to retransmit)
+                continue
             emu.counters.add("sensor_retransmissions")
             emu.first_seen.setdefault("sensor_retransmission", k * emu.period_s)
             sample = k % 65536
@@ -820,15 +836,7 @@ def _wait_lockstep(
             continue
         got = recv(min(0.05, (min(resend_at, give_up) - now) / NS))
         if got is not None:
-            frame, t_rx = got
-            emu.on_frame(frame, 0.0)
-            if emu.has_answer():
-                emu.cmd_rx_ns[k] = t_rx
-                if not retransmitted:  # else the wait for the retransmission would feed the
-                    rt = t_rx - t_sent_ns  # timeout, which would then grow without bound
-                    emu.lockstep_rt_ns = (
-                        rt if not emu.lockstep_rt_ns else (0.9 * emu.lockstep_rt_ns + 0.1 * rt)
-                    )
+            take(got)
 
 
 def warm_up(codec: Any = None) -> float:

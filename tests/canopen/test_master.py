@@ -249,7 +249,8 @@ def test_lost_sensor_tpdos_coast_then_stop() -> None:
 
 def test_boot_fails_cleanly_without_a_node() -> None:
     res, _, link, _, _, _ = _run(0.1, before_boot=lambda rig: rig.pv.power_off())
-    assert res.status == "boot failed: no boot-up from node(s) [17] within 2 s"
+    wait = load_network_profile().lockstep_timeouts.bootup_s  # lockstep: the relaxed value
+    assert res.status == f"boot failed: no boot-up from node(s) [17] within {wait:g} s"
     assert not any(f.arbitration_id == 0x080 for _, f, _ in link.trace)  # no SYNC, no start
 
 
