@@ -119,6 +119,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             port.recv,
             ControllerRunSettings(
                 idle_timeout_s=args.idle_timeout_s,
+                startup_timeout_s=getattr(args, "startup_timeout_s", 30.0),
                 wait=args.wait,
                 spin_s=args.spin_us * 1e-6,
                 period_s=period,

@@ -67,6 +67,13 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         help="stop when no position frame arrived for this long (default 10)",
     )
     p.add_argument(
+        "--startup-timeout-s",
+        type=float,
+        default=30.0,
+        help="stop when the first position frame has not come after this long (default 30; "
+        "hil run gives more, as long as it waits for the emulator to start)",
+    )
+    p.add_argument(
         "--position-timeout-s",
         type=float,
         default=ControllerSafety().position_timeout_s,

@@ -130,6 +130,10 @@ def run_one(
         str(sub),
         "--idle-timeout-s",
         "5" if args.mode == "realtime" else "30",
+        # the emulator is started after the controller is ready and may take up to the 180 s
+        # _wait_t0 allows (a software-emulated VM took more than 30 s): wait for its first frame
+        "--startup-timeout-s",
+        "240",
         "--position-timeout-s",
         # lockstep is as slow as the machine makes it: the timeout then only guards a dead peer
         str(ControllerSafety().position_timeout_s) if args.mode == "realtime" else "10",

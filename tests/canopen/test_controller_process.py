@@ -116,6 +116,10 @@ def lockstep_across_processes_equals_sim(
             str(tmp_path / "plant"),
             "--done-idle-s",
             "0.5",
+            # the emulator waits for a master that is slow to start (a software-emulated VM
+            # took longer than the default 10 s to start the controller's interpreter)
+            "--idle-timeout-s",
+            f"{30 * slow:g}",
             "--max-wall-s",
             f"{120 * slow:g}",
         ],
@@ -142,7 +146,7 @@ def lockstep_across_processes_equals_sim(
         )
     finally:
         _, plant_err = plant.communicate(timeout=60 * slow)
-    assert ctrl.returncode == 0, ctrl.stderr
+    assert ctrl.returncode == 0, f"{ctrl.stderr}\n--- the emulator:\n{plant_err}"
     assert plant.returncode == 0, plant_err
     cdoc = json.loads((tmp_path / "ctrl" / "controller.json").read_text())
     assert cdoc["status"] == "done" and cdoc["samples"] == samples
