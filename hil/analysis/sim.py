@@ -184,7 +184,11 @@ def simulate(
     ``quantisation`` models the wire's resolution inside the compiled loop. ``measure`` and
     ``actuate`` are arbitrary Python hooks on the measurement and the command (a custom wire
     model, a delay study); with them, or with a trajectory that is not built in, the loop runs in
-    Python around the same compiled steps (same results, slower)."""
+    Python around the same compiled steps (same results, slower).
+
+    ``name`` is one of ``controller.CONTROLLER_NAMES`` (any case); an unknown one raises
+    :class:`ParameterError`. A run whose observer diverges is not an error: its result records
+    it (``observer_diverged_at_s`` in the metrics)."""
     config = config or ControllerConfig()
     model = scenario.model
     params = scenario.plant

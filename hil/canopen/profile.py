@@ -305,7 +305,11 @@ def _timeouts(d: Mapping[str, Any], base: Timeouts) -> Timeouts:
 
 
 def load_network_profile(spec: str | Path = "cia408") -> NetworkProfile:
-    """Load a network profile by built-in name (``cia408``) or TOML path."""
+    """Load a network profile by built-in name (``cia408``) or TOML path.
+
+    Raises :class:`ProfileError` naming the file when it is missing or unreadable, a timing
+    mode is unknown, a node is missing, node IDs or COB-IDs collide, or a scaling is not
+    finite and positive."""
     path = BUILTIN.get(str(spec), Path(spec))
     try:
         doc = tomllib.loads(path.read_text())

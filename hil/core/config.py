@@ -81,7 +81,10 @@ def plant_params_to_mapping(p: PlantParams) -> dict[str, Any]:
 
 
 def load_plant_params(spec: str | Path) -> PlantParams:
-    """Read a parameter file: a built-in name (``paper``) or a TOML path."""
+    """Read a parameter file: a built-in name (``paper``) or a TOML path (``spec``).
+
+    Raises :class:`ParameterError` naming the file when it is missing or unreadable, is not
+    TOML, has an unknown key or a non-number, or a value :class:`PlantParams` refuses."""
     name = str(spec)
     path = builtin_plant_path(name) if name in BUILTIN_PLANTS else Path(spec)
     try:
@@ -97,7 +100,10 @@ def load_plant_params(spec: str | Path) -> PlantParams:
 
 
 def scaled(p: PlantParams, factors: Mapping[str, float]) -> PlantParams:
-    """``p`` with fields multiplied by ``factors`` (e.g. ``{"mass_kg": 1.2}``): mismatch studies."""
+    """``p`` with fields multiplied by ``factors`` (e.g. ``{"mass_kg": 1.2}``): mismatch studies.
+
+    Raises :class:`ParameterError` for a key that is not a numeric field of ``PlantParams``, a
+    non-finite factor, or a scaled value the dataclass refuses (e.g. a negative mass)."""
     known = _fields(PlantParams)
     changes: dict[str, Any] = {}
     for key, factor in factors.items():

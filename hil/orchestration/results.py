@@ -55,7 +55,9 @@ def result_from_records(
 def load_run(
     directory: Path, name: str, scenario: Scenario
 ) -> tuple[SimResult, dict[str, Any], dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Rebuild a SimResult from what the emulator and the controller wrote."""
+    """Rebuild a SimResult from what the emulator and the controller wrote in ``directory``.
+
+    Raises :class:`HilError` naming the directory when a file or a key is missing."""
     try:
         plant = dict(np.load(directory / "plant.npz"))
         ctrl = dict(np.load(directory / "controller.npz"))

@@ -188,7 +188,10 @@ class Profile:
 
 
 def load_profile(spec: str | Path) -> Profile:
-    """Load a profile by built-in name (``default``, ``canopen``) or TOML path."""
+    """Load a profile by built-in name (``default``, ``canopen``) or TOML path (``spec``).
+
+    Raises :class:`ProfileError` naming the file when the profile or its DBC is missing or
+    unreadable, or a message, signal, unit or group in it does not fit the DBC."""
     name = str(spec)
     path = builtin_profile_path(name) if name in BUILTIN_PROFILE_FILES else Path(spec)
     try:
