@@ -86,9 +86,10 @@ def test_the_hil_verbs_run_the_network_with_a_network_profile(tmp_path: Path) ->
     """``hil plant --profile cia408`` and ``hil controller --profile cia408`` are the same two
     applications (the verbs hand a network profile to them)."""
     channel = f"canopen-verbs-{secrets.token_hex(4)}"
-    lockstep_across_processes_equals_sim(
+    doc = lockstep_across_processes_equals_sim(
         tmp_path, ["--interface", "hil_local", "--channel", channel], duration_s=0.2, via_verbs=True
     )
+    assert doc["status"] == "done" and doc["samples"] == 200
 
 
 def lockstep_across_processes_equals_sim(
@@ -97,9 +98,10 @@ def lockstep_across_processes_equals_sim(
     duration_s: float = 0.5,
     slow: float = 1.0,
     via_verbs: bool = False,
-) -> None:
+) -> dict:
     """The two CANopen entry points as processes on ``bus`` (python-can options), lockstep;
-    asserts their records against hil sim --rig sync (also run on vcan0 in tests/socketcan)."""
+    asserts their records against hil sim --rig sync (also run on vcan0 in tests/socketcan).
+    Returns the master's controller.json."""
     samples = round(duration_s * 1000)
     common = ["--timing", "lockstep", "--duration-s", f"{duration_s:g}"]
     plant = subprocess.Popen(
@@ -165,3 +167,4 @@ def lockstep_across_processes_equals_sim(
     np.testing.assert_array_equal(y, sim.series["y_m"])
     log = (tmp_path / "ctrl" / "bus.log").read_text()
     assert " 000#8200" in log and " 000#0100" in log  # the master's reset and start, candump
+    return cdoc

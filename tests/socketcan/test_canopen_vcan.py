@@ -13,6 +13,7 @@ pytestmark = pytest.mark.socketcan
 
 def test_canopen_lockstep_on_vcan0_equals_sim(tmp_path: Path) -> None:
     # a software-emulated VM is slow: a short run, generous timeouts (lockstep needs no speed)
-    lockstep_across_processes_equals_sim(
+    doc = lockstep_across_processes_equals_sim(
         tmp_path, ["--interface", "socketcan", "--channel", "vcan0"], duration_s=0.2, slow=5.0
     )
+    assert doc["status"] == "done" and doc["samples"] == 200 and doc["missing_samples"] == 0
