@@ -8,7 +8,7 @@ import re
 import numpy as np
 
 from .nodes import EMULATED, SLOW
-from .scenarios import Run
+from .scenarios import RATE_REALTIME, Run
 
 PLANT_JSON_KEYS = {
     "samples",
@@ -208,9 +208,42 @@ def test_plant_output_files(lockstep: Run, realtime: Run) -> None:
             "skipped_samples",
         ):
             assert isinstance(run.result["counters"].get(key, 0), int)
-    np.testing.assert_array_equal(realtime.npz["answered"][:30], True)
+    _answered_matches_what_this_side_sent(realtime)
     assert not realtime.npz["answered"][36]
     assert realtime.npz["cmd_rx_ns"][36] == 0
+
+
+def _answered_matches_what_this_side_sent(run: Run) -> None:
+    """Section 5.2: `answered[k]` is true exactly when an answer to k arrived by D_k + T. For the
+    samples 0..29 this suite answered each once, ACTIVE; its send time (CLOCK_MONOTONIC, taken
+    before the frame left) decides: sent well before D_k + T it must be counted answered, sent
+    after D_k + T it must not. A host stall can make this suite answer late (it did once in CI,
+    sample 0 on a loaded 2-vCPU host); such a sample must then be counted missed, not answered.
+    Sends within the transport time of D_k + T may go either way."""
+    z = run.npz
+    period_ns = round(1e9 / RATE_REALTIME)
+    margin_ns = 2_000_000  # a frame crosses the local bus in well under 2 ms (p99 < 1 ms here)
+    sent_ns = {}
+    for f in run.link.frames:
+        if f.direction == "tx" and f.frame_id == 0x110:
+            k = run.link.codec.decode(0x110, f.data).sample
+            sent_ns.setdefault(k, int(f.mono * 1e9))
+    checked = 0
+    for k in range(30):
+        due_ns = int(z["deadline_ns"][k]) + period_ns
+        if k not in sent_ns:
+            assert not z["answered"][k], f"sample {k}: counted answered, this side sent nothing"
+        elif sent_ns[k] <= due_ns - margin_ns:
+            rx_ms = (int(z["cmd_rx_ns"][k]) - due_ns + period_ns) / 1e6
+            assert z["answered"][k], (
+                f"sample {k}: answered {(due_ns - sent_ns[k]) / 1e6:.3f} ms before D_k + T, "
+                f"counted missed (cmd_rx_ns - D_k = {rx_ms:.3f} ms)"
+            )
+            checked += 1
+        elif sent_ns[k] > due_ns:
+            assert not z["answered"][k], f"sample {k}: sent after D_k + T, counted answered"
+            checked += 1
+    assert checked >= 25, f"only {checked} of samples 0..29 were clearly in time or late"
 
 
 def test_plant_json_log_entries_without_a_log(lockstep: Run) -> None:
