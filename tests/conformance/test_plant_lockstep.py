@@ -261,7 +261,9 @@ def test_no_retransmission_of_a_sample_answered_in_time(lockstep: Run) -> None:
             d = link.codec.decode(0x110, f.data)
             k = d.sample  # samples < 65536 here
             if k not in answer_t and k in first_tx and f.t >= first_tx[k]:
-                answer_t[k] = f.t
+                # the time the frame had left, not the stamp taken before sending: a stall
+                # of this suite between the two (a loaded host) is not the plant's doing
+                answer_t[k] = f.sent_t if f.sent_t is not None else f.t
     spurious = [
         (k, round((answer_t[k] - first_tx[k]) * 1e3, 2), round((t - first_tx[k]) * 1e3, 2))
         for k, t in sorted(retransmitted.items())
