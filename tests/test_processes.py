@@ -1,12 +1,14 @@
 """Two processes over udp_multicast: ``hil run`` end to end, logs that standard tools read,
 clean shutdown. Lockstep only: these tests assert results, never timing."""
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import can
@@ -20,6 +22,13 @@ from hil.core.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 HIL = [sys.executable, "-m", "hil"]
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return "?"
 
 
 def _children_with(marker: str) -> list[int]:
@@ -220,7 +229,17 @@ def _wait_for_line(proc: subprocess.Popen[str], needle: str, timeout_s: float) -
     raise AssertionError(f"no line with {needle!r} within {timeout_s} s:\n{''.join(lines[-20:])}")
 
 
+def _as_a_background_job() -> None:
+    # what a shell does to the background jobs of a script (and what a test runner launched
+    # so passes on): SIGINT and SIGQUIT ignored
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGQUIT, signal.SIG_IGN)
+
+
 def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
+    """SIGINT stops `hil run` (exit 130) and both children; the emulator writes its results.
+    Started as a background job (SIGINT ignored when it starts): `kill -INT` stops it all the
+    same (it did not, and ran on, when this suite itself was started from a script with `&`)."""
     out = tmp_path / "intr"
     proc = subprocess.Popen(
         [
@@ -240,12 +259,34 @@ def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
+        preexec_fn=_as_a_background_job,
     )
     # both children are up and the loop runs once the emulator reports its first second
     _wait_for_line(proc, " / 600 s", timeout_s=180)
     assert len(_children_with(str(out))) >= 3
+    t_sigint = time.monotonic()
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        left = {pid: _cmdline(pid) for pid in _children_with(str(out))}
+        sig = {
+            line.split(":")[0]: line.split()[1]
+            for line in (Path("/proc") / str(proc.pid) / "status").read_text().splitlines()
+            if line.startswith(("SigBlk", "SigIgn", "SigCgt", "SigPnd", "ShdPnd"))
+        }
+        proc.kill()
+        for pid in left:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+        raise AssertionError(
+            f"hil run still running 60 s after SIGINT; its signal masks {sig}; this process's "
+            f"{signal.pthread_sigmask(signal.SIG_BLOCK, [])}, {signal.getsignal(signal.SIGINT)}; "
+            f"processes: {left}; its stderr:\n"
+            + err[-3000:]
+        ) from None
+    print(f"hil run exited {time.monotonic() - t_sigint:.2f} s after SIGINT")
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err
     assert _children_with(str(out)) == []

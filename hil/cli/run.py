@@ -78,7 +78,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = prepare_out(args.out)
     bus_cfg = bus_config_from_args(args, udp_port=free_udp_port())
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, raise_interrupted)  # SIGINT raises KeyboardInterrupt
+        signal.signal(signal.SIGTERM, raise_interrupted)
+        # SIGINT raises KeyboardInterrupt, also when this process was started with SIGINT
+        # ignored (a shell starts the background jobs of a script so): `kill -INT` must stop
+        # the run and its children, whoever started it
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     _log.info(
         f"hil run: {', '.join(n.upper() for n in names)}, {args.mode}, {scenario.rate_hz:g} Hz, "
         f"{scenario.duration_s:g} s, profile {args.profile}; bus: {bus_cfg.describe()}"

@@ -31,6 +31,7 @@ class Frame:
     decoded: Decoded | None = None
     k: int | None = None  # the (unwrapped) sample the frame carries or, telemetry, was sent with
     sent_t: float | None = None  # tx frames: time.time() once bus.send() returned (it has left)
+    sent_mono: float | None = None  # tx frames: time.monotonic() once bus.send() returned
 
 
 @dataclass
@@ -110,7 +111,7 @@ class ControllerLink:
     def send_raw(self, frame_id: int, data: bytes, *, extended: bool = False) -> Frame:
         t, mono = time.time(), time.monotonic()  # both taken before the frame leaves
         self.bus.send(message(frame_id, data, extended=extended))
-        f = Frame(t, mono, "tx", frame_id, data, extended, sent_t=time.time())
+        f = Frame(t, mono, "tx", frame_id, data, extended, sent_t=time.time(), sent_mono=time.monotonic())
         self.frames.append(f)
         return f
 
@@ -207,7 +208,7 @@ class PlantLink:
     def send_raw(self, frame_id: int, data: bytes) -> Frame:
         t, mono = time.time(), time.monotonic()  # both taken before the frame leaves
         self.bus.send(message(frame_id, data))
-        f = Frame(t, mono, "tx", frame_id, data, sent_t=time.time())
+        f = Frame(t, mono, "tx", frame_id, data, sent_t=time.time(), sent_mono=time.monotonic())
         self.frames.append(f)
         return f
 

@@ -215,32 +215,33 @@ def test_plant_output_files(lockstep: Run, realtime: Run) -> None:
 
 def _answered_matches_what_this_side_sent(run: Run) -> None:
     """Section 5.2: `answered[k]` is true exactly when an answer to k arrived by D_k + T. For the
-    samples 0..29 this suite answered each once, ACTIVE; its send time (CLOCK_MONOTONIC, taken
-    before the frame left) decides: sent well before D_k + T it must be counted answered, sent
-    after D_k + T it must not. A host stall can make this suite answer late (it did once in CI,
-    sample 0 on a loaded 2-vCPU host); such a sample must then be counted missed, not answered.
-    Sends within the transport time of D_k + T may go either way."""
+    samples 0..29 this suite answered each once, ACTIVE; when it sent decides (CLOCK_MONOTONIC
+    before bus.send() and after it returned, which brackets the frame's departure): gone well
+    before D_k + T, it must be counted answered; not yet sent at D_k + T, it must not. A host
+    stall can make this suite answer late (it did in CI: sample 0 on a loaded 2-vCPU host);
+    such a sample must then be counted missed, not answered. Sends that straddle D_k + T, or
+    within the transport time of it, may go either way."""
     z = run.npz
     period_ns = round(1e9 / RATE_REALTIME)
     margin_ns = 2_000_000  # a frame crosses the local bus in well under 2 ms (p99 < 1 ms here)
-    sent_ns = {}
+    sent_ns: dict[int, tuple[int, int]] = {}  # k -> (before send, after send)
     for f in run.link.frames:
-        if f.direction == "tx" and f.frame_id == 0x110:
+        if f.direction == "tx" and f.frame_id == 0x110 and f.sent_mono is not None:
             k = run.link.codec.decode(0x110, f.data).sample
-            sent_ns.setdefault(k, int(f.mono * 1e9))
+            sent_ns.setdefault(k, (int(f.mono * 1e9), int(f.sent_mono * 1e9)))
     checked = 0
     for k in range(30):
         due_ns = int(z["deadline_ns"][k]) + period_ns
         if k not in sent_ns:
             assert not z["answered"][k], f"sample {k}: counted answered, this side sent nothing"
-        elif sent_ns[k] <= due_ns - margin_ns:
+        elif sent_ns[k][1] <= due_ns - margin_ns:
             rx_ms = (int(z["cmd_rx_ns"][k]) - due_ns + period_ns) / 1e6
             assert z["answered"][k], (
-                f"sample {k}: answered {(due_ns - sent_ns[k]) / 1e6:.3f} ms before D_k + T, "
+                f"sample {k}: answered {(due_ns - sent_ns[k][1]) / 1e6:.3f} ms before D_k + T, "
                 f"counted missed (cmd_rx_ns - D_k = {rx_ms:.3f} ms)"
             )
             checked += 1
-        elif sent_ns[k] > due_ns:
+        elif sent_ns[k][0] > due_ns:
             assert not z["answered"][k], f"sample {k}: sent after D_k + T, counted answered"
             checked += 1
     assert checked >= 25, f"only {checked} of samples 0..29 were clearly in time or late"
