@@ -102,6 +102,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -892,17 +893,27 @@ class EmbeddedExecutor(Executor):
 
 
 class DaskExecutor(Executor):
-    """A local Dask cluster of ``workers`` processes, or an existing one at ``scheduler``."""
+    """A local Dask cluster of ``workers`` processes, or an existing one at ``scheduler``.
+
+    The local cluster starts when the study is known (:meth:`warm`): the kernels are loaded in
+    this process first and the workers are forked from it where the OS can fork, so that they
+    start with the imports and the compiled kernels in memory (a spawned worker imports and
+    loads them again: about 1.2 s more of the study's wall time on the 2-vCPU host). A cluster
+    that does not come up within ``FORK_START_TIMEOUT_S`` is replaced by a spawned one."""
+
+    FORK_START_TIMEOUT_S = 60.0
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None) -> None:
-        import logging
-
         try:
-            from dask.distributed import Client, LocalCluster
+            from dask.distributed import Client
         except ImportError as exc:  # pragma: no cover - a dependency of the project
             raise ParameterError(f"--workers/--scheduler need dask[distributed]: {exc}") from None
         self._cluster: Any = None
+        self._client: Any = None
         self._futures: list[Any] = []
+        self._addresses: list[str] = []
+        self.address: str | None = None
+        self.start_method: str | None = None
         if scheduler:
             self.kind = "dask-scheduler"
             try:
@@ -918,25 +929,53 @@ class DaskExecutor(Executor):
                 raise ParameterError(
                     f"the Dask scheduler at {scheduler} has no workers (60 s)"
                 ) from None
+            self._connected()
         else:
             if workers is None or workers < 1:
                 raise ParameterError(f"--workers must be >= 1, got {workers!r}")
             self.kind = "dask-local"
-            import dask
+            self.workers = workers
 
+    def _start_local(self) -> None:
+        """The local cluster: forked workers where the OS forks (they inherit what this process
+        has loaded), else spawned; one that does not start in time is replaced by a spawned
+        one."""
+        methods = ["fork", "spawn"] if "fork" in multiprocessing.get_all_start_methods() else []
+        for method in methods or ["spawn"]:
+            try:
+                self._launch(method)
+                self.start_method = method
+                break
+            except (TimeoutError, OSError, RuntimeError) as exc:
+                self._shutdown()
+                if method == "spawn":
+                    raise ParameterError(f"the local Dask cluster did not start: {exc}") from None
+                log(f"hil montecarlo: forked Dask workers did not start ({exc}); spawning them")
+        # our own worker processes share the terminal: Ctrl-C is the parent's to handle
+        self._client.run(_pool_worker_init)
+        self._connected()
+
+    def _launch(self, method: str) -> None:
+        import dask
+        from dask.distributed import Client, LocalCluster
+
+        settings = {
             # the workers' statistical profiler (a dashboard diagnostic) costs ~10 % CPU here
-            with dask.config.set({"distributed.worker.profile.enabled": False}):
-                self._cluster = LocalCluster(
-                    n_workers=workers,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
-                    silence_logs=logging.ERROR,
-                )
-            self._client = Client(self._cluster)
-            self._client.wait_for_workers(workers, timeout=120)
-            # our own worker processes share the terminal: Ctrl-C is the parent's to handle
-            self._client.run(_pool_worker_init)
+            "distributed.worker.profile.enabled": False,
+            "distributed.worker.multiprocessing-method": method,
+        }
+        with dask.config.set(settings):
+            self._cluster = LocalCluster(
+                n_workers=self.workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address="127.0.0.1:0",  # its HTTP server: loopback, any free port
+                silence_logs=logging.ERROR,
+            )
+        self._client = Client(self._cluster)
+        self._client.wait_for_workers(self.workers, timeout=self.FORK_START_TIMEOUT_S)
+
+    def _connected(self) -> None:
         info = self._client.scheduler_info(n_workers=-1)["workers"]
         self._addresses = sorted(info)
         self.workers = sum(int(w.get("nthreads", 1)) for w in info.values())
@@ -957,7 +996,14 @@ class DaskExecutor(Executor):
 
     def warm(self, study: Study, controllers: Sequence[str]) -> float:
         """Load the kernels on every worker now (a task pinned to each), so that the first
-        batches do not pay it; returns the slowest worker's seconds."""
+        batches do not pay it; returns the slowest worker's seconds. A local cluster starts
+        here, after this process has loaded them (its forked workers then have them)."""
+        if self._client is None:
+            t0 = time.perf_counter()
+            warm_worker(study, controllers)
+            self._start_local()
+            if self.start_method == "fork":
+                return time.perf_counter() - t0
         futs = [
             self._client.submit(warm_worker, study, tuple(controllers), workers=[a], pure=False)
             for a in self._addresses
@@ -967,6 +1013,8 @@ class DaskExecutor(Executor):
     def run(self, tasks: Sequence[BatchTask]) -> Iterator[Outcome]:
         from dask.distributed import as_completed as dask_completed
 
+        if self._client is None:  # not warmed: the workers load the kernels with their first task
+            self._start_local()
         self._futures = [self._client.submit(run_batch, t, pure=False) for t in tasks]
         index = {f.key: i for i, f in enumerate(self._futures)}
         for fut in dask_completed(self._futures):
@@ -977,15 +1025,23 @@ class DaskExecutor(Executor):
             fut.release()
 
     def describe(self) -> dict[str, Any]:
-        return {"kind": self.kind, "workers": self.workers, "scheduler": self.address}
+        out = {"kind": self.kind, "workers": self.workers, "scheduler": self.address}
+        if self.start_method is not None:
+            out["start_method"] = self.start_method  # the local cluster's workers
+        return out
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
             if self._futures:
                 self._client.cancel(self._futures)
         self._futures = []
-        with contextlib.suppress(Exception):
-            self._client.close()
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        if self._client is not None:
+            with contextlib.suppress(Exception):
+                self._client.close()
+            self._client = None
         if self._cluster is not None:
             with contextlib.suppress(Exception):
                 self._cluster.close()

@@ -64,6 +64,35 @@ def test_executors_give_identical_tables(tmp_path: Path) -> None:
     assert not multiprocessing.active_children()
 
 
+def test_local_cluster_forks_and_falls_back_to_spawned_workers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The local cluster's workers are forked from this process (kernels already loaded); when
+    forked workers do not come up, spawned ones run the study, with the same table."""
+    study = _study()
+    _run(study, tmp_path / "embedded", 4)
+    forked = mc.DaskExecutor(workers=1)
+    _run(study, tmp_path / "forked", 4, executor=forked)
+    assert forked.start_method == "fork"
+    launch = mc.DaskExecutor._launch
+    tried = []
+
+    def fork_fails(self: mc.DaskExecutor, method: str) -> None:
+        tried.append(method)
+        if method == "fork":
+            raise TimeoutError("no worker within 60 s (injected)")
+        launch(self, method)
+
+    monkeypatch.setattr(mc.DaskExecutor, "_launch", fork_fails)
+    spawned = mc.DaskExecutor(workers=1)
+    report = _run(study, tmp_path / "spawned", 4, executor=spawned)
+    assert tried == ["fork", "spawn"] and spawned.start_method == "spawn"
+    assert report.summary["executor"]["start_method"] == "spawn"
+    for label in ("forked", "spawned"):
+        assert _table(tmp_path / label).equals(_table(tmp_path / "embedded")), label
+    assert not multiprocessing.active_children()
+
+
 def test_a_row_is_what_hil_sim_gives(tmp_path: Path) -> None:
     """Rerun one variant through hil sim's simulate, plant and rig built by hand: the same row
     (plant parameters, spool dynamics, command delay, sensor noise with the variant's seed, the
