@@ -39,3 +39,30 @@ def test_progress_on_a_terminal_redraws_in_place(capsys: pytest.CaptureFixture[s
     bar.done("done")
     err = capsys.readouterr().err
     assert err.count("\r") == 11 and err.count("\n") == 1
+
+
+def test_timeseries_csv_reads_back_every_value_exactly(tmp_path: Path) -> None:
+    """timeseries_<NAME>.csv: the header is the series' names, and every cell parses back to
+    the same float64 as the result held (NaN where it held NaN): nothing rounded away."""
+    import csv
+    import math
+
+    from hil.analysis.report import write_timeseries
+    from hil.analysis.sim import simulate
+    from hil.core.scenario import Scenario
+
+    result = simulate("ofdesc", Scenario(duration_s=0.05))
+    result.series["y_m"][3] = math.nan  # a missing value goes through as such
+    (path,) = write_timeseries(tmp_path, [result])
+    assert path.name == "timeseries_OFDESC.csv"
+    with path.open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == list(result.series)
+    assert len(rows) == 1 + len(result.series["t_s"]) == 51
+    for j, name in enumerate(rows[0]):
+        want = [float(v) for v in result.series[name]]
+        got = [float(row[j]) for row in rows[1:]]
+        assert all(
+            (math.isnan(a) and math.isnan(b)) or a == b for a, b in zip(got, want, strict=True)
+        ), name
+    assert rows[4][rows[0].index("y_m")] == "nan"

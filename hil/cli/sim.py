@@ -11,7 +11,6 @@ import time
 from typing import Any
 
 from controller.observer import ObserverParams, spectral_radii
-from hil.analysis import plots
 from hil.analysis.batch import Job, run_many
 from hil.analysis.report import (
     build_summary,
@@ -66,6 +65,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     write_summary(out / "summary.json", summary)
     written = write_timeseries(out, results)
     if not args.no_plots:
+        from hil.analysis import plots  # matplotlib: a second of imports, only for figures
+
         written += plots.write_all(results, summary, out)
     print(format_table(summary))
     _log.info(
@@ -141,6 +142,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     text = format_sweep(sweep)
     (out / "sweep.txt").write_text(text + "\n")
     if not args.no_plots:
+        from hil.analysis import plots
+
         plots.plot_sweep(sweep, out / "sweep.png")
     print(text)
     _log.info(f"wrote {out / 'sweep.json'}, sweep.txt" + ("" if args.no_plots else ", sweep.png"))
