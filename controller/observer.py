@@ -27,6 +27,7 @@ The set-up (matrix exponential) runs once in numpy; the per-sample update is com
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -118,7 +119,20 @@ def observer_matrices(
     Row i is (Phi[i, 0:5], G_y[i], G_slope[i], G_f[i], Phi_ol[i, 0:5], G_f_ol[i]): the observer's
     update, then its model without the innovation over one sample (the rig compensation's
     prediction); without the NDO the d1 row and column are zero, so d1 stays exactly 0.
+
+    A pure function of frozen parameters, remembered per (model, params, period): a Monte Carlo
+    study keeps the controller's nominal model for every variant, and ``hil sim`` runs three
+    controllers with the same observer, so the matrix exponentials are computed once (they were
+    a fifth of a 10 s run's compute). The caller gets its own copy.
     """
+    o, g2 = _observer_matrices(model, params, float(period_s))
+    return o.copy(), g2
+
+
+@functools.lru_cache(maxsize=64)
+def _observer_matrices(
+    model: PlantParams, params: ObserverParams, period_s: float
+) -> tuple[NDArray[np.float64], float]:
     g2_nominal = g2_g3(model, 0.0)[0] if params.discretisation == "exact" else 0.0
     f, ly = linear_part(model, params, g2_nominal)
     n = f.shape[0]

@@ -139,3 +139,21 @@ def test_observer_period_validated() -> None:
         ExtendedStateObserver(MODEL, ObserverParams(), 0.0)
     with pytest.raises(ParameterError):
         dataclasses.replace(ObserverParams(), alpha=(40.0, -600.0, 4000.0, 1e4))
+
+
+def test_remembered_matrices_are_the_computed_ones_and_the_callers_own() -> None:
+    """observer_matrices remembers its result per (model, params, period): the same values as
+    computing them afresh, for another period other values, and a caller that writes into its
+    copy changes nothing for the next one."""
+    from controller.observer import _observer_matrices, observer_matrices
+
+    model, params = PlantParams(), ObserverParams()
+    first, g2 = observer_matrices(model, params, 1e-3)
+    fresh, g2_fresh = _observer_matrices.__wrapped__(model, params, 1e-3)
+    np.testing.assert_array_equal(first, fresh)
+    assert g2 == g2_fresh
+    first[:] = 0.0
+    again, _ = observer_matrices(model, params, 1e-3)
+    np.testing.assert_array_equal(again, fresh)
+    other, _ = observer_matrices(model, params, 2e-3)
+    assert not np.array_equal(other, fresh)
