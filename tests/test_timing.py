@@ -293,3 +293,41 @@ def test_host_warning_only_when_the_rate_was_not_held() -> None:
     slipped = {**ok, "slips": {"count": 40, "total_ms": 250.0, "max_ms": 30.0}}
     assert "slipped 250.0 ms in 40 stalls" in host_warning("OFDESC", slipped, "realtime")
     assert host_warning("OFDESC", missed, "lockstep") == ""
+
+
+def test_bookkeeping_is_bounded_per_call_and_loses_nothing() -> None:
+    """BusPort.flush after each command does at most BOOKKEEPING_BATCH frames (the work after a
+    command stays bounded: 256 at once made the nodes late every ~106 samples), a backlog
+    beyond BOOKKEEPING_BACKLOG all at once (memory bounded), and with force the rest: the
+    frame and bit counts at the end are those of every frame sent."""
+    import can
+
+    from hil.bus import port as port_mod
+    from hil.wire.canbits import frame_bits
+
+    bus = can.Bus(interface="virtual", channel="bookkeeping-test", receive_own_messages=False)
+    port = BusPort(bus)
+    try:
+        sent = [Frame(0x100 + k % 7, bytes([k % 256] * (k % 9))) for k in range(300)]
+        batch = port_mod.BOOKKEEPING_BATCH
+        for i, f in enumerate(sent):
+            port.send(f)
+            if i % 3 == 2:  # a node's ~3 frames per sample, one flush per sample
+                before = len(port._pending)
+                port.flush()
+                done = before - len(port._pending)
+                assert done in (0, batch), done
+                assert len(port._pending) < batch + 3
+        backlog = [Frame(0x200, bytes(8))] * (port_mod.BOOKKEEPING_BACKLOG + 1)
+        for f in backlog:
+            port.send(f)
+        port.flush()
+        assert port._pending == []
+        stats = port.stats()  # forces the rest
+        everything = sent + backlog
+        assert stats["frames_tx"] == len(everything)
+        assert stats["bits_tx"] == sum(frame_bits(f.arbitration_id, f.data) for f in everything)
+        assert stats["frames_by_id"]["0x200"] == len(backlog)
+        assert sum(stats["frames_by_id"].values()) == len(everything)
+    finally:
+        bus.shutdown()

@@ -4,7 +4,8 @@ and log every frame to a standard file (candump ``.log``, BLF, ASC).
 Lean by design: ``send`` and ``recv`` do only the bus call and append one tuple to a pending list;
 the bookkeeping (frames per ID, exact stuffed bits counted by a compiled kernel over a whole
 batch) happens in :meth:`BusPort.flush`, which the runners call after the command is out and
-which does its work once per ``BOOKKEEPING_BATCH`` frames. Without a log, memory stays bounded
+which does a bounded amount of it, ``BOOKKEEPING_BATCH`` frames at a time (all of a backlog
+beyond ``BOOKKEEPING_BACKLOG``, a busy foreign bus). Without a log, memory stays bounded
 whatever the run's length (nothing per frame outlives its batch); with one (the emulator, whose
 run has a length), the frames are kept and the file is written once, when the run ends.
 """
@@ -28,8 +29,13 @@ from hil.wire.types import Frame
 #: Consecutive send or receive failures after which the bus counts as down.
 MAX_CONSECUTIVE_SEND_ERRORS = 50
 MAX_CONSECUTIVE_RECV_ERRORS = 50
-#: Frames per bookkeeping batch (one compiled bit count, one pass over the counters).
-BOOKKEEPING_BATCH = 256
+#: Frames per bookkeeping call (one compiled bit count, one pass over the counters): small, so
+#: that the work after each command stays bounded (~0.1 ms here). 256 at a time took 0.6-3 ms
+#: once every ~100 samples, long enough to make the node late for the next sample: the
+#: periodic missed samples (every 105-108) of `make demo`.
+BOOKKEEPING_BATCH = 32
+#: Pending frames beyond which one call does them all (memory bounded on a busy bus).
+BOOKKEEPING_BACKLOG = 1024
 
 
 def _spin_until(now_ns: Callable[[], int]) -> Callable[[int], None]:
@@ -261,12 +267,18 @@ class BusPort:
         return frame, float(msg.timestamp or 0.0)
 
     def flush(self, force: bool = False) -> None:
-        """The deferred bookkeeping: counts per ID and exact stuffed bits of the frames since the
-        last batch, once ``BOOKKEEPING_BATCH`` frames are pending (or with ``force``). Call it
-        when nothing is urgent (after the command); it costs nothing between batches."""
+        """The deferred bookkeeping: counts per ID and exact stuffed bits of the oldest
+        ``BOOKKEEPING_BATCH`` pending frames once that many are pending (all of them with
+        ``force``). Call it when nothing is urgent (after the command): it costs nothing between
+        batches and a bounded amount in one (a node sees ~3 frames per sample, so one call per
+        sample keeps up)."""
         if not force and len(self._pending) < BOOKKEEPING_BATCH:
             return
-        pending, self._pending = self._pending, []
+        if force or len(self._pending) > BOOKKEEPING_BACKLOG:
+            pending, self._pending = self._pending, []
+        else:
+            pending = self._pending[:BOOKKEEPING_BATCH]
+            del self._pending[:BOOKKEEPING_BATCH]
         # the realtime-to-monotonic offset of receive stamps, kept current (NTP may slew)
         self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
         if not pending:

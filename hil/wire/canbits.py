@@ -89,26 +89,33 @@ def _frame_bits_batch(
     data: NDArray[np.uint8],
     out: NDArray[np.int64],
 ) -> None:
+    bits = np.empty(160, dtype=np.uint8)  # one scratch buffer for the whole batch
     for i in range(ids.shape[0]):
-        out[i] = _frame_bits(ids[i], data[i, : dlc[i]], ext[i])
+        n = _unstuffed(ids[i], data[i, : dlc[i]], ext[i], bits)
+        out[i] = n + _stuff_count(bits, n) + FIXED_TAIL_BITS
 
 
 def frame_bits_many(frames: list[tuple[int, bytes, bool]]) -> NDArray[np.int64]:
-    """:func:`frame_bits` of many frames (arbitration id, data, extended) in one compiled call."""
+    """:func:`frame_bits` of many frames (arbitration id, data, extended) in one compiled call.
+
+    The payloads go to the kernel as one buffer (each padded to 8 bytes): no per-frame numpy
+    call on the Python side, which was most of the cost (0.6-1.2 ms for 256 frames)."""
     n = len(frames)
-    ids = np.empty(n, dtype=np.int64)
-    ext = np.empty(n, dtype=np.bool_)
-    dlc = np.empty(n, dtype=np.int64)
-    data = np.zeros((n, 8), dtype=np.uint8)
-    for i, (arb, payload, extended) in enumerate(frames):
-        if len(payload) > 8:
-            raise ValueError("classical CAN carries at most 8 data bytes")
-        ids[i] = arb
-        ext[i] = extended
-        dlc[i] = len(payload)
-        data[i, : len(payload)] = np.frombuffer(payload, dtype=np.uint8)
     out = np.empty(n, dtype=np.int64)
-    _frame_bits_batch(ids, ext, dlc, data, out)
+    if not n:
+        return out
+    ids, payloads, extended = zip(*frames, strict=True)
+    dlc = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
+    if int(dlc.max()) > 8:
+        raise ValueError("classical CAN carries at most 8 data bytes")
+    data = np.frombuffer(b"".join(d.ljust(8, b"\0") for d in payloads), dtype=np.uint8)
+    _frame_bits_batch(
+        np.fromiter(ids, dtype=np.int64, count=n),
+        np.fromiter(extended, dtype=np.bool_, count=n),
+        dlc,
+        data.reshape(n, 8),
+        out,
+    )
     return out
 
 
