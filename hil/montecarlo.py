@@ -116,7 +116,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -899,9 +899,10 @@ class DaskExecutor(Executor):
     this process first and the workers are forked from it where the OS can fork, so that they
     start with the imports and the compiled kernels in memory (a spawned worker imports and
     loads them again: about 1.2 s more of the study's wall time on the 2-vCPU host). A cluster
-    that does not come up within ``FORK_START_TIMEOUT_S`` is replaced by a spawned one."""
+    that does not come up within ``START_TIMEOUT_S["fork"]`` is replaced by a spawned one."""
 
-    FORK_START_TIMEOUT_S = 60.0
+    #: seconds for the workers to come up, per start method (spawned ones import everything)
+    START_TIMEOUT_S: ClassVar[Mapping[str, float]] = {"fork": 60.0, "spawn": 120.0}
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None) -> None:
         try:
@@ -940,8 +941,8 @@ class DaskExecutor(Executor):
         """The local cluster: forked workers where the OS forks (they inherit what this process
         has loaded), else spawned; one that does not start in time is replaced by a spawned
         one."""
-        methods = ["fork", "spawn"] if "fork" in multiprocessing.get_all_start_methods() else []
-        for method in methods or ["spawn"]:
+        forks = "fork" in multiprocessing.get_all_start_methods()
+        for method in ("fork", "spawn") if forks else ("spawn",):
             try:
                 self._launch(method)
                 self.start_method = method
@@ -973,7 +974,7 @@ class DaskExecutor(Executor):
                 silence_logs=logging.ERROR,
             )
         self._client = Client(self._cluster)
-        self._client.wait_for_workers(self.workers, timeout=self.FORK_START_TIMEOUT_S)
+        self._client.wait_for_workers(self.workers, timeout=self.START_TIMEOUT_S[method])
 
     def _connected(self) -> None:
         info = self._client.scheduler_info(n_workers=-1)["workers"]

@@ -89,10 +89,8 @@ def _frame_bits_batch(
     data: NDArray[np.uint8],
     out: NDArray[np.int64],
 ) -> None:
-    bits = np.empty(160, dtype=np.uint8)  # one scratch buffer for the whole batch
     for i in range(ids.shape[0]):
-        n = _unstuffed(ids[i], data[i, : dlc[i]], ext[i], bits)
-        out[i] = n + _stuff_count(bits, n) + FIXED_TAIL_BITS
+        out[i] = _frame_bits(ids[i], data[i, : dlc[i]], ext[i])
 
 
 def frame_bits_many(frames: list[tuple[int, bytes, bool]]) -> NDArray[np.int64]:
