@@ -25,24 +25,17 @@ HIL = [sys.executable, "-m", "hil"]
 
 
 def _cmdline(pid: int) -> str:
+    """The command line of a process ('' once it is gone)."""
     try:
         return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
     except OSError:
-        return "?"
+        return ""
 
 
 def _children_with(marker: str) -> list[int]:
     """PIDs of processes whose command line mentions ``marker`` (our output directory)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and int(entry.name) != os.getpid():
-            try:
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if marker in cmd:
-                pids.append(int(entry.name))
-    return pids
+    pids = (int(e.name) for e in Path("/proc").iterdir() if e.name.isdigit())
+    return [pid for pid in pids if pid != os.getpid() and marker in _cmdline(pid)]
 
 
 @pytest.fixture(scope="module")
