@@ -127,6 +127,34 @@ def test_answers_slower_than_a_period_miss_every_sample() -> None:
     assert t["late_commands"] >= 48  # each arrives during the next interval and is used there
 
 
+def test_an_answer_waiting_when_the_emulator_wakes_just_after_the_interval_counts() -> None:
+    """The emulator descheduled between sending sample 30 and its receive, waking a little after
+    D_30 + T (within the slip threshold, so no slip): the answer had arrived 0.2 ms after the
+    sensor frame and waits in the socket. It counts at its arrival stamp (answered, in force
+    0.2 ms into the interval), not as a frame of the next interval (it did in CI: sample 0)."""
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=0.05)
+    link = FakeLink(clock, sc.period_s, lambda k: 200_000)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    stalled = []
+
+    def send(frame: Frame) -> None:
+        link.send(frame)
+        if frame.arbitration_id != 0x100 and emu.k == 30 and not stalled:
+            stalled.append(clock.now_ns())
+            clock.advance_ns(PERIOD + 100_000)  # after the telemetry: wakes 0.1 ms past D + T
+
+    run_plant(
+        emu, send, link.recv, PlantRunSettings(mode="realtime", start_delay_s=0.0), clock=clock
+    )
+    a = emu.arrays()
+    assert stalled, "the stall was not injected"
+    assert emu.result()["missed_samples"] == 0, np.flatnonzero(~a["answered"]).tolist()
+    assert a["cmd_rx_ns"][30] - a["sensor_tx_ns"][30] == 200_000
+    assert a["switch_s"][30] == pytest.approx(math.ceil(200e-6 / emu.h) * emu.h)
+    assert emu.counters.get("watchdog_trips") == 0
+
+
 class _FakeBus:
     """The minimum of a python-can bus: frames appear when the fake clock says so."""
 

@@ -723,10 +723,12 @@ def run_plant(
         # 3. its answer, until the next deadline
         end = deadline + period_ns
         _receive_until(emu, recv, clock, end, deadline, deadline, deadline + spin_ns)
-        if not emu.has_answer() and clock.now_ns() > end + sched.slip_threshold_ns:
-            # the emulator woke late: an answer may be waiting that arrived in time
-            while not emu.has_answer() and (got := recv(0.0)) is not None:
-                _take(emu, got, deadline)
+        # no answer by D_k + T: one may be waiting that arrived in time, if the emulator was
+        # descheduled before it read it (any lateness: one stalled past D_k + T by less than
+        # the slip threshold left it for the next interval, where it counted as missed). Its
+        # arrival stamp decides; frames that arrived after D_k + T are late either way.
+        while not emu.has_answer() and (got := recv(0.0)) is not None:
+            _take(emu, got, deadline)
         # 4. the physics of [t_k, t_k+1), then the next sensor frame
         emu.finish_interval()
         frames = emu.sensor_frames() if not emu.finished else []

@@ -238,7 +238,8 @@ def _answered_matches_what_this_side_sent(run: Run) -> None:
             rx_ms = (int(z["cmd_rx_ns"][k]) - due_ns + period_ns) / 1e6
             assert z["answered"][k], (
                 f"sample {k}: answered {(due_ns - sent_ns[k][1]) / 1e6:.3f} ms before D_k + T, "
-                f"counted missed (cmd_rx_ns - D_k = {rx_ms:.3f} ms)"
+                f"counted missed (cmd_rx_ns - D_k = {rx_ms:.3f} ms); plant counters "
+                f"{run.result.get('counters')}, slips {run.result.get('slips')}"
             )
             checked += 1
         elif sent_ns[k][0] > due_ns:
