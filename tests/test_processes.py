@@ -276,8 +276,7 @@ def test_interrupt_leaves_no_process_behind(tmp_path: Path) -> None:
         raise AssertionError(
             f"hil run still running 60 s after SIGINT; its signal masks {sig}; this process's "
             f"{signal.pthread_sigmask(signal.SIG_BLOCK, [])}, {signal.getsignal(signal.SIGINT)}; "
-            f"processes: {left}; its stderr:\n"
-            + err[-3000:]
+            f"processes: {left}; its stderr:\n" + err[-3000:]
         ) from None
     print(f"hil run exited {time.monotonic() - t_sigint:.2f} s after SIGINT")
     assert proc.returncode == 130, err[-2000:]

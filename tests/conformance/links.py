@@ -111,7 +111,9 @@ class ControllerLink:
     def send_raw(self, frame_id: int, data: bytes, *, extended: bool = False) -> Frame:
         t, mono = time.time(), time.monotonic()  # both taken before the frame leaves
         self.bus.send(message(frame_id, data, extended=extended))
-        f = Frame(t, mono, "tx", frame_id, data, extended, sent_t=time.time(), sent_mono=time.monotonic())
+        f = Frame(
+            t, mono, "tx", frame_id, data, extended, sent_t=time.time(), sent_mono=time.monotonic()
+        )
         self.frames.append(f)
         return f
 

@@ -56,9 +56,7 @@ def test_controller_frames_follow_the_sender_rules(ctrl: Run, ctrl_timeout: Run)
         link = run.link
         frames = [f for f in link.frames if f.direction == "rx"]
         assert len(frames) > 50
-        assert (
-            sender_rule_violations(frames, link.codec, CONTROLLER_IDS) == []
-        )
+        assert sender_rule_violations(frames, link.codec, CONTROLLER_IDS) == []
 
 
 def test_every_sample_answered_once_with_its_counter(ctrl: Run) -> None:
@@ -233,7 +231,9 @@ def test_valve_fault_rearm_needs_40_positions(ctrl: Run) -> None:
     assert first_active is not None, "never ACTIVE again"
     # as test_fault_answers_safe_then_rearms: the 40th valid position is answered ACTIVE (41st
     # if the report arrived just before that position's own count started)
-    assert first_active in (40, 41), f"ACTIVE again at the {first_active}th position after the report"
+    assert first_active in (40, 41), (
+        f"ACTIVE again at the {first_active}th position after the report"
+    )
     assert all(m != ACTIVE for m in modes[: first_active - 1])
 
 
