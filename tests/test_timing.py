@@ -155,6 +155,39 @@ def test_an_answer_waiting_when_the_emulator_wakes_just_after_the_interval_count
     assert emu.counters.get("watchdog_trips") == 0
 
 
+def test_realtime_telemetry_goes_out_after_the_answer_and_reports_t_k() -> None:
+    """Telemetry (every 10th sample) leaves after the answer to its sample, never between the
+    position frame and the answer; its status is that of t_k (sample 0: DISABLED, although the
+    answer to 0 has armed the valve by the time the frames go out)."""
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=0.03)
+    link = FakeLink(clock, sc.period_s, lambda k: 200_000)
+    codec = Codec(load_profile("default"))
+    emu = PlantEmulator(sc, codec)
+    sent: list[tuple[int, Frame, int]] = []
+
+    def send(frame: Frame) -> None:
+        sent.append((emu.k, frame, clock.now_ns()))
+        link.send(frame)
+
+    run_plant(
+        emu, send, link.recv, PlantRunSettings(mode="realtime", start_delay_s=0.0), clock=clock
+    )
+    a = emu.arrays()
+    assert emu.result()["missed_samples"] == 0
+    telemetry = [(k, f, t) for k, f, t in sent if codec.decode(*f).group == "telemetry"]
+    assert sorted({k for k, _, _ in telemetry}) == [0, 10, 20]
+    for k, _, t in telemetry:
+        assert t >= a["cmd_rx_ns"][k] > a["sensor_tx_ns"][k], k
+    states = [
+        codec.decode(*f).fields["valve_state"]
+        for k, f, _ in telemetry
+        if k == 0 and "valve_state" in codec.decode(*f).fields
+    ]
+    assert states and all(s == 0 for s in states), states  # DISABLED at t_0
+    assert emu.valve_state.name == "ACTIVE"
+
+
 class _FakeBus:
     """The minimum of a python-can bus: frames appear when the fake clock says so."""
 

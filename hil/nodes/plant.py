@@ -13,11 +13,11 @@ Realtime loop, per sample k (deadline D_k on an absolute grid):
 2. if the emulator itself woke late (it was descheduled: a host stall), the catch-up policy
    applies; the default ``slip`` moves the grid by that lateness, so plant time pauses and
    nothing is integrated with a stale command because the emulator was late (counted as slips);
-3. send the pre-encoded sensor frame of sample k, then telemetry;
+3. send the pre-encoded sensor frame of sample k;
 4. wait for the answer in a blocking receive until D_k + T; a frame's arrival time is its
    receive time stamp (kernel or sender, python-can's ``Message.timestamp``) where the interface
    gives one, so a frame that waited in the socket while the emulator was stalled still counts at
-   the time it arrived;
+   the time it arrived; then the telemetry due at k (decimated), off the answer's path;
 5. integrate [t_k, t_k+1) in one compiled call per command segment (the answer switches in at the
    sub-step boundary after its arrival), record, encode the sensor frame of k+1.
 
@@ -207,10 +207,28 @@ class PlantEmulator:
             return self.sensor_frames()
         return encode_position(self.codec, self._sensor_sample)
 
-    def telemetry_frames(self) -> list[Frame]:
-        """Decimated telemetry (pressures, motion, energy, status) of the current state."""
+    def telemetry_status(self) -> tuple[int, int, int, int] | None:
+        """The status fields of the telemetry due now (valve state, rejected frames, missed
+        samples, watchdog trips), or None if none is due. Taken at t_k, so that telemetry sent
+        later in the interval (realtime: after the answer) still reports t_k."""
         if self.telemetry_every == 0 or self.k % self.telemetry_every:
+            return None
+        return (
+            int(self.valve_state),
+            min(self.rejected(), 65535),
+            min(self.counters.get("missed_samples"), 65535),
+            min(self.counters.get("watchdog_trips"), 65535),
+        )
+
+    def telemetry_frames(self, status: tuple[int, int, int, int] | None = None) -> list[Frame]:
+        """Decimated telemetry (pressures, motion, energy, status) of the state at t_k: the
+        physical state does not change before the interval is integrated; the status fields are
+        ``status`` (from :meth:`telemetry_status` at t_k) or, without it, read now."""
+        if status is None:
+            status = self.telemetry_status()
+        if status is None:
             return []
+        valve_state, rejected, missed, trips = status
         u = self.applied
         x = tuple(float(v) for v in self.x)
         p1, p2, ps = self.model.pressures(x, u, self.params)
@@ -219,7 +237,7 @@ class PlantEmulator:
             "p1_pa": p1,
             "p2_pa": p2,
             "ps_pa": ps,
-            "valve_state": int(self.valve_state),
+            "valve_state": valve_state,
             "velocity_mps": float(self.x[1]),
             "supply_flow_m3ps": w[POWER_INDEX["supply_flow"]],
             "power_drawn_w": w[POWER_INDEX["drawn"]],
@@ -227,9 +245,9 @@ class PlantEmulator:
             "energy_throttle_j": float(
                 self.energy[POWER_INDEX["throttle_in"]] + self.energy[POWER_INDEX["throttle_out"]]
             ),
-            "rejected_frames": min(self.rejected(), 65535),
-            "missed_samples": min(self.counters.get("missed_samples"), 65535),
-            "watchdog_trips": min(self.counters.get("watchdog_trips"), 65535),
+            "rejected_frames": rejected,
+            "missed_samples": missed,
+            "watchdog_trips": trips,
         }
         frames = []
         for m in self.codec.messages("telemetry"):
@@ -718,8 +736,7 @@ def run_plant(
         for f in frames:
             send(f)
         emu.sensor_tx_ns[k] = t_tx
-        for f in emu.telemetry_frames():
-            send(f)
+        status = emu.telemetry_status()  # at t_k; the frames go out after the answer
         # 3. its answer, until the next deadline
         end = deadline + period_ns
         _receive_until(emu, recv, clock, end, deadline, deadline, deadline + spin_ns)
@@ -729,6 +746,12 @@ def run_plant(
         # arrival stamp decides; frames that arrived after D_k + T are late either way.
         while not emu.has_answer() and (got := recv(0.0)) is not None:
             _take(emu, got, deadline)
+        # telemetry of sample k once its answer is in (or its interval is over), so that its
+        # encoding and frames never compete with the answer: every 10th sample's round trip was
+        # p50 +120 us / p99 +350 us when it went out right after the position frame
+        if status is not None:
+            for f in emu.telemetry_frames(status):
+                send(f)
         # 4. the physics of [t_k, t_k+1), then the next sensor frame
         emu.finish_interval()
         frames = emu.sensor_frames() if not emu.finished else []
