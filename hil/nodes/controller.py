@@ -20,7 +20,7 @@ from hil.core.errors import DecodeError, EncodeError
 from hil.nodes.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
 from hil.wire.canbits import frame_bits, frame_bits_many
 from hil.wire.codec import Codec
-from hil.wire.e2e import E2EStatus
+from hil.wire.e2e import COUNTER_MODULUS, E2EStatus
 from hil.wire.frames import (
     GroupAssembler,
     Mode,
@@ -28,7 +28,7 @@ from hil.wire.frames import (
     ValveState,
     encode_command,
 )
-from hil.wire.types import Frame, sample_delta
+from hil.wire.types import SAMPLE_MODULUS, Frame, sample_delta
 from plant_emulator.errors import InvalidInput, ParameterError
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
@@ -185,11 +185,28 @@ class ControllerNode:
             enc = codec.message_encoder(m.name)
             self._command_encoders.append((enc, [order.index(f) for f in enc.field_names]))
         self._position_names = {m.name for m in codec.messages("position")}
+        self._command_order = (
+            True
+            if len(self._command_encoders) == 1 and self._command_encoders[0][1] == [0, 1, 2]
+            else None
+        )
+        # the common case (one position message with both counters, the next sample, the next
+        # alive counter, plausible, ACTIVE) decoded into an array, see _answer_next
+        self._next_position: tuple[Any, str, int, int] | None = None
+        (pm, *more) = codec.messages("position")
+        if not more and pm.sample is not None and pm.alive is not None:
+            dec = codec.message_decoder(pm.name)
+            names = dec.field_names
+            if "position_m" in names:
+                i_status = names.index("sensor_status") if "sensor_status" in names else -1
+                self._next_position = (dec, pm.name, names.index("position_m"), i_status)
         self.last_sample: int | None = None
         self.k = -1  # unwrapped index of the last answered sample
         self._first_k: int | None = None  # the first sample seen: --duration-s counts from it
         self._last_frames: list[Frame] = []
-        self._last_command: ValveCommand | None = None  # what _last_frames carry
+        # what _last_frames carry: a ValveCommand, or its (sample, u1, u2, mode) made one when
+        # needed (a repeated sample), so that answering costs no dataclass construction
+        self._last_command: ValveCommand | tuple[int, float, float, Mode] | None = None
         self._coast_y_m: float | None = None  # the prediction standing in for a rejected y
         self.state = "INIT"
         self.fault_reason = ""
@@ -250,6 +267,8 @@ class ControllerNode:
     def _command(self, sample: int, u1: float, u2: float, mode: Mode) -> list[Frame]:
         """The command frames (one per message of the command group; EncodeError as encode)."""
         values = (u1, u2, float(mode))
+        if self._command_order is not None:  # one message carrying u1, u2, mode in this order
+            return [self._command_encoders[0][0].encode(values, sample)]
         return [enc.encode([values[i] for i in idx], sample) for enc, idx in self._command_encoders]
 
     def _add_event(self, t_ns: int, t_s: float, what: str) -> None:
@@ -307,6 +326,11 @@ class ControllerNode:
         Send them, then call :meth:`after_send` for the bookkeeping and the status frames."""
         if self._post is not None:  # the caller did not call after_send: do it now
             self.after_send()
+        nxt = self._next_position
+        if nxt is not None and frame[0] == nxt[0].frame_id and self.state == "ACTIVE":
+            answer = self._answer_next(frame, t_rx_ns, nxt)
+            if answer is not None:
+                return answer
         try:
             part = self.codec.decode(*frame)
         except DecodeError as exc:
@@ -359,8 +383,11 @@ class ControllerNode:
             d = sample_delta(sample, self.last_sample)
             if d == 0:  # the emulator repeated a sample we answered: answer it again, the same
                 self.counters.add("repeated_samples")  # values with fresh alive counters (2.1)
-                if self._last_command is not None:
-                    self._last_frames = encode_command(self.codec, self._last_command)
+                last = self._last_command
+                if last is not None:
+                    if isinstance(last, tuple):
+                        last = self._last_command = ValveCommand(*last)
+                    self._last_frames = encode_command(self.codec, last)
                 return list(self._last_frames)
             if d > 1:
                 self.counters.add("skipped_samples", d - 1)
@@ -385,6 +412,56 @@ class ControllerNode:
         if d > 1:
             self.controller.coast(y_m, d - 1)
         return self._answer(k, sample, y_m, t_rx_ns)
+
+    def _answer_next(
+        self, frame: Frame, t_rx_ns: int, nxt: tuple[Any, str, int, int]
+    ) -> list[Frame] | None:
+        """The answer to the usual frame, in few steps: the position frame of the sample after
+        the last answered one, with the next alive counter, sensor status 0, neither frozen nor
+        implausible, in ACTIVE with a trusted stream. None (and nothing changed) for any other
+        frame, which then takes the general path of :meth:`on_frame`; for this one, the state
+        changes are exactly the general path's (classify: OK; _plausible: True; a new sample).
+        Tested against the general path sample for sample (tests/test_controller_node.py)."""
+        dec, name, i_pos, i_status = nxt
+        data = frame[1]
+        sup = self.supervisor
+        last_sample = self.last_sample
+        prev_alive = sup.last_alive.get(name)
+        last_y, prev_y = self._last_y, self._prev_y
+        if (
+            last_sample is None
+            or prev_alive is None
+            or last_y is None
+            or prev_y is None
+            or not sup.trusted
+            or frame[2] != dec.is_extended
+            or len(data) != dec.length
+        ):
+            return None
+        status, sample, alive = dec.decode_into(data)
+        if (
+            status
+            or sample != (last_sample + 1) % SAMPLE_MODULUS
+            or alive != (prev_alive + 1) % COUNTER_MODULUS
+        ):
+            return None
+        values = dec.values
+        if i_status >= 0 and values[i_status] != 0.0:  # a sensor fault or an unknown code (NaN)
+            return None
+        y = float(values[i_pos])
+        predicted = last_y + (last_y - prev_y)
+        if y == last_y or abs(y - predicted) > self.safety.max_innovation_m:
+            return None  # may be frozen or implausible: the general path decides
+        sup.last_alive[name] = alive
+        counts = sup.counts
+        counts["OK"] = counts.get("OK", 0) + 1
+        sup.good_in_row += 1
+        self._same_count = 0
+        self._coast_y_m = predicted
+        self._implausible = 0
+        self._prev_y, self._last_y = last_y, y
+        self._last_valid_ns = t_rx_ns
+        return self._answer(self.k + 1, sample, y, t_rx_ns)
 
     def _plausible(self, y: float, d: int, k: int, t_ns: int) -> bool:
         """Freeze and jump checks of the sensor; False: do not use this sample (then
@@ -493,7 +570,7 @@ class ControllerNode:
         self.last_sample, self.k = sample, k
         self._last_frames = frames
         mode = Mode.ACTIVE if self.state == "ACTIVE" else Mode.HOLD
-        self._last_command = ValveCommand(sample % 65536, u1, u2, mode)
+        self._last_command = (sample % 65536, u1, u2, mode)
         self.answered += 1
         if self.state == "ACTIVE":
             self.answered_active += 1

@@ -406,8 +406,45 @@ class MessageEncoder:
                 f"{b.name}: {len(values)} values for the {len(b.field_names)} fields "
                 f"{list(b.field_names)}"
             )
-        b.tx[:] = values
+        tx = b.tx
+        for i, v in enumerate(values):  # a few scalar stores: cheaper than tx[:] = a sequence
+            tx[i] = v
         return self._codec._encode(b, 0, sample, None)
+
+
+class MessageDecoder:
+    """Decode one message into a reused array: the hot-loop path.
+
+    Obtained from :meth:`Codec.message_decoder`. :meth:`decode_into` returns the kernel's
+    status and counters and leaves the SI values in :attr:`values` (field order); it raises
+    nothing, so a caller with a nonzero status hands the frame to :meth:`Codec.decode` for the
+    error and its reason (the rare path).
+    """
+
+    __slots__ = ("_bound", "_codec", "field_names", "frame_id", "is_extended", "length", "values")
+
+    def __init__(self, codec: Codec, bound: _Bound) -> None:
+        self._codec = codec
+        self._bound = bound
+        self.frame_id = bound.frame_id
+        self.is_extended = bound.is_extended
+        self.length = bound.length
+        #: The logical fields, in the order of :attr:`values`.
+        self.field_names: tuple[str, ...] = bound.field_names
+        #: The SI values of the last frame decoded with status 0 (the codec's own buffer).
+        self.values: np.ndarray = bound.rx
+
+    def decode_into(self, data: bytes) -> tuple[int, int, int]:
+        """(status, sample, alive) of ``data`` (this message's bytes, of its length): status 0
+        is a frame that passed its CRC, ranges and counter checks; -1 for a counter the message
+        lacks. The caller checks the length."""
+        b = self._bound
+        word = (
+            _INT64.unpack(data)[0] if b.length == 8 else int.from_bytes(data, "little", signed=True)
+        )
+        c = self._codec
+        status, sample, alive, _, _ = c._decode_entry(c._itab, c._ftab, b.row, word, b.rx)
+        return status, sample, alive
 
 
 class Codec:
@@ -491,6 +528,10 @@ class Codec:
     def message_encoder(self, name: str) -> MessageEncoder:
         """A fast encoder of message ``name`` taking its values as a sequence or array."""
         return MessageEncoder(self, self._message(name))
+
+    def message_decoder(self, name: str) -> MessageDecoder:
+        """A fast decoder of message ``name`` into an array (status codes, no exceptions)."""
+        return MessageDecoder(self, self._message(name))
 
     def _message(self, name: str) -> _Bound:
         try:

@@ -1,0 +1,114 @@
+"""The controller node's short path for the usual frame (``ControllerNode._answer_next``) against
+its general path: the same frames out and the same state, sample for sample, over a stream with
+every kind of irregularity the short path hands back to the general one."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from controller import ControllerConfig, make_controller
+from controller.trajectory import Sine
+from hil.core.scenario import Scenario
+from hil.nodes.controller import ControllerNode
+from hil.nodes.plant import PlantEmulator
+from hil.wire.codec import Codec
+from hil.wire.frames import PositionSample, ValveState, encode_position
+from hil.wire.profile import load_profile
+from hil.wire.types import Frame
+
+SAMPLES = 1500
+
+
+def _node(short_path: bool) -> ControllerNode:
+    ctrl = make_controller("ofdesc", ControllerConfig(), Sine(), 1e-3)
+    node = ControllerNode(ctrl, Codec(load_profile("default")), 1e-3)
+    assert node._next_position is not None  # the default profile has the short path
+    if not short_path:
+        node._next_position = None
+    return node
+
+
+def _stream(k: int, y: float, sensor: Codec, telemetry: Codec, held: list[float]) -> list[Frame]:
+    """The frames of sample k (true position y), irregular at chosen samples."""
+    if k in (300, 301, 302):  # lost
+        return []
+    if k in (1200, 1201):  # the position of 1199 twice more (far from a freeze)
+        y = held[0]
+    held[:] = [y]
+    if 400 <= k < 425:  # frozen sensor (while the reference moves)
+        y = 0.0123
+    if k == 500:  # an implausible jump
+        y += 0.005
+    status = 1 if k == 600 else 0  # a sensor fault report
+    frames = encode_position(sensor, PositionSample(k % 65536, y, status))
+    if k == 700:  # a wrong CRC, then the same sample intact
+        bad = Frame(frames[0][0], bytes([frames[0][1][0] ^ 0x01]) + frames[0][1][1:], False)
+        frames = [bad, *encode_position(sensor, PositionSample(k % 65536, y, 0))]
+    if k == 800:  # a duplicate (the same bytes twice)
+        frames = frames * 2
+    if k == 900:  # an alive counter jump (a frame lost on the way): encoded, not sent
+        frames = encode_position(sensor, PositionSample(k % 65536, y, 0))
+    if k == 1000:  # a retransmission: the same sample with a fresh alive counter
+        frames = frames + encode_position(sensor, PositionSample(k % 65536, y, 0))
+    if k == 1100:  # the valve reports FAULT
+        frames = frames + telemetry.encode("telemetry", {"valve_state": int(ValveState.FAULT)})
+    return frames
+
+
+def test_short_path_equals_the_general_path_sample_for_sample() -> None:
+    fast, slow = _node(True), _node(False)
+    taken = []
+    real = fast._answer_next
+
+    def counting(*a):  # type: ignore[no-untyped-def]
+        got = real(*a)
+        taken.append(got is not None)
+        return got
+
+    fast._answer_next = counting  # type: ignore[method-assign]
+    emu = PlantEmulator(Scenario(duration_s=SAMPLES * 1e-3), Codec(load_profile("default")))
+    sensor, telemetry = Codec(load_profile("default")), Codec(load_profile("default"))
+    t_ns = 10_000_000
+    held: list[float] = []
+    for k in range(SAMPLES):
+        y = float(emu.x[0])
+        for frame in _stream(k, y, sensor, telemetry, held):
+            t_ns += 50_000
+            a, b = fast.on_frame(frame, t_ns), slow.on_frame(frame, t_ns)
+            assert a == b, f"sample {k}: {a} vs {b}"
+            for c in a:
+                emu.on_frame(c, 0.0)
+            assert fast.after_send(t_ns + 1000) == slow.after_send(t_ns + 1000), k
+        for node in (fast, slow):
+            node.on_timeout(t_ns)
+        emu.advance(lockstep=True)
+        t_ns += 1_000_000
+    # the stream exercised the general path (faults, re-arming) and mostly the short one
+    assert fast.counters.get("faults") >= 2 and fast.counters.get("rearms") >= 2
+    assert sum(taken) > 0.8 * SAMPLES and not all(taken)
+    for name in (
+        "state",
+        "k",
+        "last_sample",
+        "answered",
+        "answered_active",
+        "answered_safe",
+        "_same_count",
+        "_implausible",
+        "_last_y",
+        "_prev_y",
+        "_coast_y_m",
+        "_last_valid_ns",
+        "valve_fault_seen",
+    ):
+        assert getattr(fast, name) == getattr(slow, name), name
+    assert fast.counters.counts == slow.counters.counts
+    assert dataclasses.asdict(fast.supervisor) == dataclasses.asdict(slow.supervisor)
+    assert fast.result() == slow.result()
+    fa, sa = fast.arrays(), slow.arrays()
+    for col in fa:
+        if col == "controller_compute_ns":  # measured time, not state
+            continue
+        np.testing.assert_array_equal(fa[col], sa[col], err_msg=col)
