@@ -188,6 +188,38 @@ def test_realtime_telemetry_goes_out_after_the_answer_and_reports_t_k() -> None:
     assert emu.valve_state.name == "ACTIVE"
 
 
+def _rig_run(rig, mode: str, delay_ns: int):  # type: ignore[no-untyped-def]
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=0.2, rig=rig)
+    link = FakeLink(clock, sc.period_s, lambda k: delay_ns)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    run_plant(
+        emu, link.send, link.recv, PlantRunSettings(mode=mode, start_delay_s=0.0), clock=clock
+    )
+    assert emu.result()["missed_samples"] == 0
+    return emu.arrays()
+
+
+def test_a_delay_of_whole_samples_latches_at_the_next_deadline_like_sync() -> None:
+    """With a command delay of one sample (the sync/realistic rigs), a command that arrived
+    0.31 ms into interval k is in force from exactly t_(k+1), as a CANopen valve in SYNC mode
+    applies it: the realtime run equals the lockstep one (where it arrives at t_k) sample for
+    sample. Without a delay the arrival time matters (the runs differ), and a delay of time
+    alone still adds to the arrival."""
+    from plant_emulator.params import RigParams
+
+    sync = RigParams(u1_delay_samples=1, u2_delay_samples=1)
+    rt, lock = _rig_run(sync, "realtime", 310_000), _rig_run(sync, "lockstep", 310_000)
+    np.testing.assert_array_equal(rt["y_m"], lock["y_m"])
+    np.testing.assert_array_equal(rt["u1_v"], lock["u1_v"])
+    ideal_rt = _rig_run(RigParams(), "realtime", 310_000)
+    ideal_lock = _rig_run(RigParams(), "lockstep", 310_000)
+    assert not np.array_equal(ideal_rt["y_m"], ideal_lock["y_m"])
+    timed = RigParams(u1_delay_s=1e-3, u2_delay_s=1e-3)  # 1 ms of time: added to the arrival
+    timed_rt = _rig_run(timed, "realtime", 310_000)
+    assert not np.array_equal(timed_rt["y_m"], rt["y_m"])
+
+
 class _FakeBus:
     """The minimum of a python-can bus: frames appear when the fake clock says so."""
 

@@ -124,6 +124,10 @@ class PlantEmulator:
         self._q1, self._q2 = scenario.rig.delay_substeps(
             self.period_s, scenario.integrator.substeps(self.period_s)
         )
+        # a delay of whole samples latches like a CANopen valve in SYNC mode: a command that
+        # arrived within interval k is in force from t_(k+d) (+ the fixed-time part), wherever
+        # in the interval it arrived; a delay of time alone adds to its arrival
+        self._latch = (scenario.rig.u1_delay_samples > 0, scenario.rig.u2_delay_samples > 0)
         self._events: list[tuple[int, int, float]] = []  # (sub-step, channel, value) delayed
         self._seg_bounds = np.zeros(8, dtype=np.int64)  # command segments of one interval
         self._seg_u1 = np.zeros(8)
@@ -553,14 +557,18 @@ class PlantEmulator:
 
     def _delay_pending(self) -> None:
         """The rig's transport delays: each output that would be in force from a sub-step of
-        this interval (or the next) is so only q1 (u1) or q2 (u2) sub-steps later; the pending
-        list becomes the changes due in this interval, channel by channel."""
+        this interval (or the next) is so only q1 (u1) or q2 (u2) sub-steps later, counted from
+        the interval's start for a channel with a delay of whole samples (SYNC latching: the
+        arrival time within the interval does not matter), else from its sub-step; the pending
+        list becomes the changes due in this interval, channel by channel (of two changes due
+        at one sub-step, the one received later)."""
         k0 = self.k * self.n_sub
+        latch1, latch2 = self._latch
         for boundary, u in self._pending:
-            self._events.append((k0 + boundary + self._q1, 0, u[0]))
-            self._events.append((k0 + boundary + self._q2, 1, u[1]))
+            self._events.append((k0 + (0 if latch1 else boundary) + self._q1, 0, u[0]))
+            self._events.append((k0 + (0 if latch2 else boundary) + self._q2, 1, u[1]))
         end = k0 + self.n_sub
-        due = sorted(e for e in self._events if e[0] < end)
+        due = sorted((e for e in self._events if e[0] < end), key=lambda e: (e[0], e[1]))
         self._events = [e for e in self._events if e[0] >= end]
         current = list(self._u)
         pending: list[tuple[int, tuple[float, float]]] = []
