@@ -220,6 +220,35 @@ def test_a_delay_of_whole_samples_latches_at_the_next_deadline_like_sync() -> No
     assert not np.array_equal(timed_rt["y_m"], rt["y_m"])
 
 
+def test_an_answer_read_late_but_arrived_after_the_interval_latches_one_sample_later() -> None:
+    """The emulator descheduled past D_30 + T (within the slip threshold); the answer to 30
+    arrived after D_30 + T while it was away. It is late (sample 30 missed) and belongs to the
+    next interval: with the sync rig it would latch at t_32, where the answer to 31 replaces it,
+    so the valve holds the command of 29 over [t_31, t_32) too (it must not act at t_31)."""
+    from plant_emulator.params import RigParams
+
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=0.05, rig=RigParams(u1_delay_samples=1, u2_delay_samples=1))
+    link = FakeLink(clock, sc.period_s, lambda k: 1_050_000 if k == 30 else 200_000)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    stalled = []
+
+    def send(frame: Frame) -> None:
+        link.send(frame)
+        if frame.arbitration_id == 0x100 and emu.k == 30 and not stalled:
+            stalled.append(clock.now_ns())
+            clock.advance_ns(PERIOD + 100_000)  # wakes 0.1 ms past D + T, after the answer
+
+    run_plant(
+        emu, send, link.recv, PlantRunSettings(mode="realtime", start_delay_s=0.0), clock=clock
+    )
+    a = emu.arrays()
+    assert stalled
+    assert np.flatnonzero(~a["answered"]).tolist() == [30]
+    assert a["u1_v"][31] == a["u1_v"][30] != a["u1_v"][32]
+    assert emu.counters.get("late_commands") == 1
+
+
 class _FakeBus:
     """The minimum of a python-can bus: frames appear when the fake clock says so."""
 

@@ -726,8 +726,12 @@ def run_plant(
         spin_ns = 2 * period_ns
     elif settings.wait == "block":
         spin_ns = 0
+    carry: list[tuple[Frame, int]] = []  # read during interval k, arrived after D_k + T
     while not emu.finished and not stop():
         # 1. wait for the deadline, taking what arrives meanwhile (for the coming interval)
+        for late in carry:
+            _take(emu, late, None)
+        carry.clear()
         due = sched.deadline_ns(sched.index)
         _receive_until(emu, recv, clock, due, None, due - spin_ns, due)
         k, deadline = sched.arrive(clock.now_ns())
@@ -747,13 +751,15 @@ def run_plant(
         status = emu.telemetry_status()  # at t_k; the frames go out after the answer
         # 3. its answer, until the next deadline
         end = deadline + period_ns
-        _receive_until(emu, recv, clock, end, deadline, deadline, deadline + spin_ns)
+        _receive_until(emu, recv, clock, end, deadline, deadline, deadline + spin_ns, carry)
         # no answer by D_k + T: one may be waiting that arrived in time, if the emulator was
         # descheduled before it read it (any lateness: one stalled past D_k + T by less than
         # the slip threshold left it for the next interval, where it counted as missed). Its
-        # arrival stamp decides; frames that arrived after D_k + T are late either way.
-        while not emu.has_answer() and (got := recv(0.0)) is not None:
-            _take(emu, got, deadline)
+        # arrival stamp decides. A frame that arrived after D_k + T belongs to the next interval
+        # (carried there, as if read then: a rig's SYNC-like delay latches it one sample later);
+        # the drain stops at the first one, so a flooding peer cannot hold the loop here.
+        while not emu.has_answer() and not carry and (got := recv(0.0)) is not None:
+            _take(emu, got, deadline, end, carry)
         # telemetry of sample k once its answer is in (or its interval is over), so that its
         # encoding and frames never compete with the answer: every 10th sample's round trip was
         # p50 +120 us / p99 +350 us when it went out right after the position frame
@@ -772,12 +778,23 @@ def run_plant(
     return sched
 
 
-def _take(emu: PlantEmulator, got: tuple[Frame, int], deadline_ns: int | None) -> None:
-    """One received frame into the emulator, at its arrival time relative to the interval."""
+def _take(
+    emu: PlantEmulator,
+    got: tuple[Frame, int],
+    deadline_ns: int | None,
+    end_ns: int = 0,
+    carry: list[tuple[Frame, int]] | None = None,
+) -> None:
+    """One received frame into the emulator, at its arrival time relative to the interval; with
+    ``carry``, a frame that arrived after ``end_ns`` (D_k + T) goes there instead, for the next
+    interval (read late because the emulator was: it arrived between samples)."""
     frame, t_rx = got
     k = emu.k
     if deadline_ns is None:  # between samples: in force from the next interval's start
         emu.on_frame(frame, 0.0, can_answer=False, newest_sent_k=k - 1)
+        return
+    if carry is not None and t_rx > end_ns:
+        carry.append(got)
         return
     sent = k < emu.n and emu.sensor_tx_ns[k] != 0 and t_rx >= emu.sensor_tx_ns[k]
     emu.on_frame(
@@ -795,9 +812,11 @@ def _receive_until(
     deadline_ns: int | None,
     spin_from_ns: int = 0,
     spin_until_ns: int = 0,
+    carry: list[tuple[Frame, int]] | None = None,
 ) -> None:
     """Receives until ``end_ns`` (or, with ``deadline_ns``, until the answer is in): blocking
-    in the kernel, except inside [spin_from_ns, spin_until_ns), where it polls."""
+    in the kernel, except inside [spin_from_ns, spin_until_ns), where it polls. With ``carry``,
+    a frame that arrived after ``end_ns`` is carried to the next interval (and ends the wait)."""
     while deadline_ns is None or not emu.has_answer():
         now = clock.now_ns()
         if now >= end_ns:
@@ -808,7 +827,9 @@ def _receive_until(
             until = spin_from_ns if now < spin_from_ns < end_ns else end_ns
             got = recv((until - now) / NS)
         if got is not None:
-            _take(emu, got, deadline_ns)
+            _take(emu, got, deadline_ns, end_ns, carry)
+            if carry:
+                return
 
 
 def _wait_lockstep(

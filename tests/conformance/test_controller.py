@@ -266,6 +266,25 @@ def test_fault_answers_safe_then_rearms(ctrl_timeout: Run) -> None:
     valid position is answered with the safe command (ControllerStatus FAULT); after 20
     consecutive valid, plausible positions the control law restarts: ACTIVE again."""
     log = ctrl_timeout.phase("resumed")["log"][1:]  # from the second position on
+    # This suite, a Python process, may itself stall on a loaded host: a gap between two of its
+    # positions near the controller's position timeout (20 ms) makes a FAULT there correct
+    # (section 4). The checks stop at the first such gap, measured by this side's own clocks.
+    tx = {f.data: f for f in ctrl_timeout.link.frames if f.direction == "tx"}
+    sent = [tx[ex.sent] for ex in log]
+    stall = next(
+        (
+            i
+            for i in range(1, len(sent))
+            if sent[i].mono - (sent[i - 1].sent_mono or sent[i - 1].mono)
+            >= 0.75 * sc.POSITION_TIMEOUT_S
+        ),
+        len(log),
+    )
+    assert stall >= 35, (
+        f"this suite stalled {1e3 * (sent[stall].mono - sent[stall - 1].mono):.1f} ms before its "
+        f"position {stall} (host load): too early to check the re-arm"
+    )
+    log = log[:stall]
     answers = [[c for c in commands(ex) if c.decoded.sample == ex.k % 65536] for ex in log]
     assert all(len(a) == 1 for a in answers), [len(a) for a in answers]
     modes = [a[0].decoded.raw["Mode"] for a in answers]
