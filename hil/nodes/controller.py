@@ -185,16 +185,18 @@ class ControllerNode:
             enc = codec.message_encoder(m.name)
             self._command_encoders.append((enc, [order.index(f) for f in enc.field_names]))
         self._position_names = {m.name for m in codec.messages("position")}
-        self._command_order = (
-            True
-            if len(self._command_encoders) == 1 and self._command_encoders[0][1] == [0, 1, 2]
-            else None
-        )
+        # one message carrying u1, u2, mode in this order: encoded from the values as they are
+        self._one_command = len(self._command_encoders) == 1 and self._command_encoders[0][1] == [
+            0,
+            1,
+            2,
+        ]
         # the common case (one position message with both counters, the next sample, the next
         # alive counter, plausible, ACTIVE) decoded into an array, see _answer_next
         self._next_position: tuple[Any, str, int, int] | None = None
-        (pm, *more) = codec.messages("position")
-        if not more and pm.sample is not None and pm.alive is not None:
+        positions = codec.messages("position")
+        pm = positions[0] if len(positions) == 1 else None
+        if pm is not None and pm.sample is not None and pm.alive is not None:
             dec = codec.message_decoder(pm.name)
             names = dec.field_names
             if "position_m" in names:
@@ -267,7 +269,7 @@ class ControllerNode:
     def _command(self, sample: int, u1: float, u2: float, mode: Mode) -> list[Frame]:
         """The command frames (one per message of the command group; EncodeError as encode)."""
         values = (u1, u2, float(mode))
-        if self._command_order is not None:  # one message carrying u1, u2, mode in this order
+        if self._one_command:
             return [self._command_encoders[0][0].encode(values, sample)]
         return [enc.encode([values[i] for i in idx], sample) for enc, idx in self._command_encoders]
 

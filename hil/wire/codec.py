@@ -379,6 +379,11 @@ _new_frame = tuple.__new__  # NamedTuple construction without the Python-level _
 _INT64 = struct.Struct("<q")  # an 8-byte frame <-> the kernels' little-endian signed word
 
 
+def _word(data: bytes, length: int) -> int:
+    """The kernels' little-endian signed word of a frame's bytes (``length`` of them)."""
+    return _INT64.unpack(data)[0] if length == 8 else int.from_bytes(data, "little", signed=True)
+
+
 class MessageEncoder:
     """Encode one message from values in its field order: the hot-loop path.
 
@@ -439,10 +444,8 @@ class MessageDecoder:
         is a frame that passed its CRC, ranges and counter checks; -1 for a counter the message
         lacks. The caller checks the length."""
         b = self._bound
-        word = (
-            _INT64.unpack(data)[0] if b.length == 8 else int.from_bytes(data, "little", signed=True)
-        )
         c = self._codec
+        word = _word(data, b.length)
         status, sample, alive, _, _ = c._decode_entry(c._itab, c._ftab, b.row, word, b.rx)
         return status, sample, alive
 
@@ -634,11 +637,7 @@ class Codec:
                 "wrong_dlc", f"{b.name} (0x{b.frame_id:X}): DLC {len(data)}, expected {b.length}"
             )
         try:
-            word = (
-                _INT64.unpack(data)[0]
-                if b.length == 8
-                else int.from_bytes(data, "little", signed=True)
-            )
+            word = _word(data, b.length)
         except TypeError:  # not a buffer (a list of ints, say)
             word = int.from_bytes(data, "little", signed=True)
         status, sample, alive, i, detail = self._decode_entry(
