@@ -109,7 +109,7 @@ def prv_rate(p: Array, ps_state: float, u2: float) -> float:
     return min(max(d, -r), r)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def physical_rhs(
     d1: float,
     d2: float,
@@ -223,7 +223,7 @@ def reduced_pressures(
     return (n * ps + p_load) / (1.0 + n), (ps - p_load) / (1.0 + n), ps
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def reduced_rhs(
     d1: float,
     d2: float,
@@ -315,7 +315,7 @@ def disturbance(p: Array, t: float) -> tuple[float, float]:
     return p[D1_AMP] * math.sin(p[D1_OMEGA] * t), p[D2_AMP] * math.sin(p[D2_OMEGA] * t)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def rhs(
     model: int,
     d1: float,
