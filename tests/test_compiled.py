@@ -170,3 +170,56 @@ def test_the_emulators_warm_up_compiles_every_kernel_its_loop_calls() -> None:
             emu.on_frame(frames[0], 2e-4 * (k % 3))  # mid-interval switches too
             emu.finish_interval()
     assert signatures() == before
+
+
+_CHILD_LOOP = """
+import json, sys
+import numba
+import hil.orchestration.inprocess as inprocess
+from hil.core.scenario import Scenario
+
+def signatures():
+    out = {}
+    for name, mod in list(sys.modules.items()):
+        if name.split(".")[0] not in ("hil", "controller", "plant_emulator"):
+            continue
+        for obj in list(vars(mod).values()):
+            if isinstance(obj, numba.core.registry.CPUDispatcher):
+                key = obj.py_func.__module__ + "." + obj.__name__
+                out[key] = sorted(map(str, obj.signatures))
+    return out
+
+seen = {}
+real = inprocess.run_plant
+
+def run_plant(*args, **kwargs):
+    seen["before"] = signatures()  # both nodes warmed up, the controller thread waiting
+    result = real(*args, **kwargs)
+    seen["after"] = signatures()
+    return result
+
+inprocess.run_plant = run_plant
+inprocess.run_inprocess("ofdesc", Scenario(duration_s=0.03))
+new = {
+    k: sorted(set(v) - set(seen["before"].get(k, [])))
+    for k, v in seen["after"].items()
+}
+print(json.dumps({k: v for k, v in new.items() if v}))
+"""
+
+
+@pytest.mark.skipif(
+    os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="no dispatchers without the JIT"
+)
+def test_nothing_compiles_inside_a_closed_loop_of_both_nodes() -> None:
+    """Both nodes' warm-ups cover every kernel their loops call, telemetry included: a closed
+    loop (in-process, lockstep, both nodes) adds no type signature to any kernel of the
+    project. In a fresh process, so that kernels other tests compiled cannot hide one: the
+    plant's telemetry called ``kernels.rhs`` from Python, which the warm-up had compiled only as
+    part of the integrator until the right-hand sides were inlined; it then compiled at sample 0
+    (seconds; over 30 s in the emulated CI VM, where the lockstep test gave up)."""
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD_LOOP], capture_output=True, text=True, cwd=ROOT, check=True
+    )
+    compiled_in_loop = json.loads(out.stdout.strip().splitlines()[-1])
+    assert compiled_in_loop == {}

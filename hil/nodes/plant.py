@@ -920,6 +920,11 @@ def warm_up(codec: Any = None) -> float:
         plant_kernels.advance_interval(
             mid, 1, 2e-4, 2, x, bounds, u1s, u2s, 2, p, 1e-4, energy, rec_t, rec_x, rec_u
         )
+        # the telemetry's pressures and power terms (the right-hand side called from Python:
+        # inlined into the integrator, it is not compiled with it)
+        state = tuple(float(v) for v in x)
+        model.pressures(state, (0.1, 2.0), PlantParams())
+        model.rhs(0.0, state, (0.1, 2.0), PlantParams())
     plant_kernels.sensor_reading(0.0, 0, 1e-7, 1e-6, 1)
     frame_bits(0x100, bytes(8))
     frame_bits_many([(0x100, bytes(8), False)])
