@@ -22,7 +22,6 @@ rounds; figures are medians (and p10/p90) of per-call time in microseconds::
 from __future__ import annotations
 
 import argparse
-import json
 import select
 import socket
 import sys
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.core.files import write_json
 from hil.core.scenario import Scenario
 from hil.rt.settings import machine_info
 from plant_emulator import kernels as plant_kernels
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=2) + "\n")
+    write_json(out, doc)
     print(f"wrote {out}")
     return 0
 
