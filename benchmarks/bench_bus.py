@@ -3,7 +3,8 @@
 Two fresh processes per case (hil.rt.floor.measure_floor): python-can's udp_multicast, hil_local
 (with each receive wait strategy, and with/without spinning before the deadline), and, as
 references without python-can, bare AF_UNIX datagram sockets and bare loopback UDP. Prints a
-table (round trip p50/p99, missed %) and writes JSON with the machine's description.
+table (round trip p50/p99 to the answer's receive stamp, as the loop measures it, and p50 to the
+sender's read of it; missed %) and writes JSON with the machine's description.
 
 Each case runs ``--duration-s`` seconds (default 20); ``--repeats`` runs the whole set again,
 interleaved, so a noisy minute of the host shows up as a disagreement between repeats.
@@ -49,11 +50,18 @@ def bus_for(interface: str) -> BusConfig:
 def format_table(runs: list[dict[str, Any]]) -> str:
     head = (
         f"{'transport':<22}{'wait':<10}{'samples':>8}{'p50':>8}{'p90':>8}{'p99':>8}"
-        f"{'p99.9':>9}{'max':>9}{'missed %':>10}{'skipped':>8}{'late p50':>9}{'late p99':>9}"
+        f"{'p99.9':>9}{'max':>9}{'read p50':>9}{'missed %':>10}{'skipped':>8}{'late p50':>9}"
+        f"{'late p99':>9}"
     )
-    lines = ["round trip and send lateness in us", head, "-" * len(head)]
+    lines = [
+        "round trip (to the answer's receive stamp; read: until the sender had read it) and "
+        "send lateness in us",
+        head,
+        "-" * len(head),
+    ]
     for r in runs:
         rt, late = r["round_trip_us"], r["send_lateness_us"]
+        read = r.get("read_round_trip_us") or {}
 
         def f(v: float | None, w: int = 8) -> str:
             return f"{v:>{w}.1f}" if v is not None else f"{'-':>{w}}"
@@ -61,7 +69,7 @@ def format_table(runs: list[dict[str, Any]]) -> str:
         lines.append(
             f"{r['label']:<22}{r['wait_strategy']:<10}{r['samples']:>8}{f(rt['p50'])}"
             f"{f(rt['p90'])}{f(rt['p99'])}{f(rt['p999'], 9)}{f(rt['max'], 9)}"
-            f"{f(r['missed_pct'], 10)}{r['skipped_periods']:>8}{f(late['p50'], 9)}"
+            f"{f(read.get('p50'), 9)}{f(r['missed_pct'], 10)}{r['skipped_periods']:>8}{f(late['p50'], 9)}"
             f"{f(late['p99'], 9)}"
         )
     return "\n".join(lines)
@@ -105,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             r = res["round_trip_us"]
             print(
                 f"[{rep + 1}/{args.repeats}] {label:<22} p50 {r['p50']:7.1f} us  p99 "
-                f"{r['p99']:8.1f} us  missed {res['missed_pct']:.2f} %",
+                f"{r['p99']:8.1f} us  (read p50 {res['read_round_trip_us']['p50']:7.1f} us)  "
+                f"missed {res['missed_pct']:.2f} %",
                 file=sys.stderr,
                 flush=True,
             )

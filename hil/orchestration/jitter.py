@@ -37,15 +37,14 @@ def combine_floors(floors: list[dict[str, Any]]) -> dict[str, Any]:
     minutes): samples and misses summed, round-trip percentiles averaged; each kept in
     ``parts``."""
     first = floors[0]
-    rt_keys = [k for k, v in first["round_trip_us"].items() if isinstance(v, int | float)]
-    combined = {
-        k: float(
-            np.mean(
-                [f["round_trip_us"][k] for f in floors if f["round_trip_us"].get(k) is not None]
-            )
-        )
-        for k in rt_keys
-    }
+
+    def combined(name: str) -> dict[str, float]:
+        keys = [k for k, v in first.get(name, {}).items() if isinstance(v, int | float)]
+        return {
+            k: float(np.mean([f[name][k] for f in floors if f[name].get(k) is not None]))
+            for k in keys
+        }
+
     return {
         "interface": first["interface"],
         "channel": first["channel"],
@@ -53,7 +52,8 @@ def combine_floors(floors: list[dict[str, Any]]) -> dict[str, Any]:
         "duration_s": float(sum(f["duration_s"] for f in floors)),
         "samples": int(sum(f["samples"] for f in floors)),
         "missed_samples": int(sum(f["missed_samples"] for f in floors)),
-        "round_trip_us": combined,
+        "round_trip_us": combined("round_trip_us"),
+        "read_round_trip_us": combined("read_round_trip_us"),
         "wait_strategy": first.get("wait_strategy"),
         "parts": floors,
     }
@@ -89,7 +89,13 @@ def format_table(runs: dict[str, dict[str, Any]], floor: dict[str, Any] | None =
         lines.append(
             f"floor ({floor['interface']}, {floor['duration_s']:g} s): {floor['samples']} periods, "
             f"missed {floor['missed_samples']}, round trip p50 {fr['p50']:.1f} / p99 "
-            f"{fr['p99']:.1f} / max {fr['max']:.1f} us"
+            f"{fr['p99']:.1f} / max {fr['max']:.1f} us to the answer's receive stamp (as the "
+            "loop's)"
+            + (
+                f"; p50 {rr['p50']:.1f} / p99 {rr['p99']:.1f} us to the sender's read of it"
+                if (rr := floor.get("read_round_trip_us") or {}).get("p50") is not None
+                else ""
+            )
         )
     for label, t in runs.items():
         sl = t.get("slips") or {}

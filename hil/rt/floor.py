@@ -7,7 +7,19 @@ transport can do at all. Two fresh child processes:
 * ``send`` keeps absolute deadlines ``start + k*T``: sleeps until ``spin_us`` before the
   deadline (then spins the rest, if ``spin_us > 0``), sends one 8-byte frame carrying the
   sequence number, and waits for the answer with a blocking ``recv`` whose timeout ends at the
-  next deadline. An answer that has not arrived by then is a missed sample.
+  next deadline. An answer that was not on the bus by then is a missed sample.
+
+What it measures is what the loop measures (``hil.nodes.plant.run_plant``): the round trip ends
+at the answer's *receive stamp*, the moment it was on the bus (hil_local: the echo's stamp in the
+datagram header, taken just before ``sendto``; SocketCAN and udp_multicast: the kernel's; the
+raw sockets: the echo's CLOCK_MONOTONIC in the datagram), and an answer that was on the bus in
+time counts in time even when the sender read it late. The loop's emulator stamps a command so,
+because the valve has it when it is on the bus, however late the emulator's own process wakes.
+``read_round_trip_us`` is the same ping-pong until the sender had read the answer: one process
+wake-up more (on the 2-vCPU reference VM, 2026-12-15: p50 ~50 us more). Until 2026-12-15 the
+floor reported only that figure as ``round_trip_us``, so the loop's round trip (to the stamp) was
+compared with a floor that included a wake-up the loop's does not: ``against_floor`` read ~50 us
+better than it was.
 
 Why the sender is a child too (not the calling process): both ends are then the same minimal
 process, with the same real-time options applied the same way (``hil.rt.settings.apply_realtime``), and
@@ -40,6 +52,7 @@ import secrets
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -66,6 +79,7 @@ WAITS = ("blocking", "select", "busy")
 ECHO_IDLE_S = 30.0  # an echo that hears nothing for this long exits (its parent is gone)
 HANDSHAKE_S = 5.0
 NS = 1_000_000_000
+_RAW = struct.Struct("<QQ")  # a raw transport's datagram: sequence number, send stamp (ns)
 
 
 # --------------------------------------------------------------------------- transports
@@ -74,11 +88,28 @@ NS = 1_000_000_000
 class Transport(Protocol):
     """One end of the ping-pong: 8-byte payloads carrying a sequence number."""
 
+    #: the receive stamp (CLOCK_MONOTONIC ns) of the frame the last ``recv`` returned: the
+    #: moment the frame was on the bus, as the loop's emulator stamps a command (for hil_local
+    #: the sender's stamp in the datagram header, for SocketCAN and udp_multicast the kernel's)
+    stamp_ns: int
+
     def send(self, seq: int) -> None: ...
 
     def recv(self, timeout_s: float) -> int | None: ...
 
     def close(self) -> None: ...
+
+
+_EPOCH_OFFSET_NS = time.time_ns() - time.monotonic_ns()
+
+
+def _stamp_ns(epoch_s: float) -> int:
+    """An interface's receive stamp (epoch seconds) on CLOCK_MONOTONIC, as
+    :meth:`hil.bus.port.BusPort.recv_stamped` converts it: the read time where the stamp is
+    unusable (0, in the future, or over a second old)."""
+    now = time.monotonic_ns()
+    t = round(epoch_s * 1e9) - _EPOCH_OFFSET_NS if epoch_s else now
+    return t if now - NS < t <= now else now
 
 
 class CanTransport:
@@ -101,6 +132,7 @@ class CanTransport:
         self._send_frame = getattr(bus, "send_frame", None)
         recv_frame = getattr(bus, "recv_frame", None)
         self._recv = recv_frame if recv_frame is not None else bus.recv
+        self.stamp_ns = 0
 
     def send(self, seq: int) -> None:
         if self._send_frame is not None:
@@ -128,8 +160,12 @@ class CanTransport:
                 if time.perf_counter() >= deadline:
                     return None
                 continue
-            arb, data = (got[0], got[1]) if type(got) is tuple else (got.arbitration_id, got.data)
+            if type(got) is tuple:
+                arb, data, ts = got[0], got[1], got[3]
+            else:
+                arb, data, ts = got.arbitration_id, got.data, got.timestamp
             if arb == self.rx_id and len(data) == 8:
+                self.stamp_ns = _stamp_ns(ts)
                 return int.from_bytes(data, "little")
             # anything else (an interface echoing our own frames back): ignore, wait on
 
@@ -138,7 +174,10 @@ class CanTransport:
 
 
 class RawTransport:
-    """Bare datagram sockets, no python-can: AF_UNIX or loopback UDP."""
+    """Bare datagram sockets, no python-can: AF_UNIX or loopback UDP.
+
+    A datagram is 16 bytes: the sequence number and the sender's CLOCK_MONOTONIC ns taken just
+    before ``sendto`` (little-endian u64 each), the receive stamp, as hil_local's header has."""
 
     def __init__(self, sock: socket.socket, peer: Any, wait: str, cleanup: Path | None) -> None:
         self.sock = sock
@@ -146,10 +185,11 @@ class RawTransport:
         self.wait = wait
         self._cleanup = cleanup
         self._rlist = [sock]
+        self.stamp_ns = 0
 
     def send(self, seq: int) -> None:
         if self.peer is not None:
-            self.sock.sendto(seq.to_bytes(8, "little"), self.peer)
+            self.sock.sendto(_RAW.pack(seq, time.monotonic_ns()), self.peer)
 
     def recv(self, timeout_s: float) -> int | None:
         deadline = time.perf_counter() + max(timeout_s, 0.0)
@@ -172,8 +212,9 @@ class RawTransport:
                     continue
             if self.peer is None:
                 self.peer = addr  # the echo answers whoever pinged it
-            if len(data) == 8:
-                return int.from_bytes(data, "little")
+            if len(data) == _RAW.size:
+                seq, self.stamp_ns = _RAW.unpack(data)
+                return int(seq)
 
     def close(self) -> None:
         self.sock.close()
@@ -302,7 +343,8 @@ def run_sender(
     n_warm = round(warmup_s * rate_hz)
     n = round(duration_s * rate_hz)
     spin_ns = round(spin_us * 1e3)
-    rtt = np.full(n, np.nan)  # every answer's round trip, in time or late
+    rtt = np.full(n, np.nan)  # every answer's round trip to its receive stamp, in time or late
+    rtt_read = np.full(n, np.nan)  # ... to the moment this process had read it
     sent_ns = np.zeros(n, dtype=np.int64)
     lateness = np.full(n, np.nan)
     missed = skipped = late = stray = 0
@@ -310,7 +352,7 @@ def run_sender(
     cpu0 = time.process_time()
     start = time.monotonic_ns() + 2 * period_ns
     k = -n_warm  # warm-up periods first, not recorded
-    mono, perf = time.monotonic_ns, time.perf_counter_ns
+    mono = time.monotonic_ns
     while k < n:
         deadline = start + (k + n_warm) * period_ns
         now = mono()
@@ -321,7 +363,7 @@ def run_sender(
             continue
         sleep_until_ns(deadline, spin_ns)
         seq = k & 0xFFFFFFFF
-        t_send = perf()
+        t_send = mono()
         t.send(seq)
         if k >= 0:
             sent_ns[k] = t_send
@@ -329,17 +371,27 @@ def run_sender(
         next_deadline = deadline + period_ns
         while True:
             left_ns = next_deadline - mono()
-            got = t.recv(left_ns / NS) if left_ns > 0 else None
+            # out of time: an answer may still be waiting that was on the bus in time (this
+            # process was descheduled before it read it); its receive stamp decides, as in the
+            # loop's emulator (hil.nodes.plant.run_plant)
+            got = t.recv(max(left_ns, 0) / NS)
             if got is None:
+                if left_ns > 0:
+                    continue  # timed out: one more look, without waiting
                 if k >= 0:
                     missed += 1
                 break
             if got == seq:
                 if k >= 0:
-                    rtt[k] = perf() - t_send
+                    rtt[k] = t.stamp_ns - t_send
+                    rtt_read[k] = mono() - t_send
+                    if t.stamp_ns > next_deadline:  # on the bus after the next deadline
+                        missed += 1
+                        late += 1
                 break
             if 0 <= got < n and sent_ns[got] and np.isnan(rtt[got]):
-                rtt[got] = perf() - sent_ns[got]  # a late answer to an earlier ping
+                rtt[got] = t.stamp_ns - sent_ns[got]  # a late answer to an earlier ping
+                rtt_read[got] = mono() - sent_ns[got]
                 late += 1
             else:
                 stray += 1
@@ -349,6 +401,7 @@ def run_sender(
     sent = n - skipped
     return {
         "round_trip_us": stats_us(rtt[np.isfinite(rtt)]),
+        "read_round_trip_us": stats_us(rtt_read[np.isfinite(rtt_read)]),
         "send_lateness_us": stats_us(lateness[np.isfinite(lateness)]),
         "samples": sent,
         "missed_samples": missed,
@@ -420,9 +473,10 @@ def measure_floor(
 ) -> dict[str, Any]:
     """Ping-pong between two fresh processes over ``bus`` at ``rate_hz`` for ``duration_s``.
 
-    Returns ``round_trip_us`` (count, min, mean, p50, p90, p99, p999, max; of every answer,
-    also of those that came after the next deadline, so the tail is not censored),
-    ``missed_samples`` (answer not there by the next deadline; ``answered_late`` of them came
+    Returns ``round_trip_us`` (count, min, mean, p50, p90, p99, p999, max, to the answer's
+    receive stamp; of every answer, also of those that came after the next deadline, so the
+    tail is not censored), ``read_round_trip_us`` (the same until the sender had read it),
+    ``missed_samples`` (answer not on the bus by the next deadline; ``answered_late`` of them came
     later, ``unanswered`` never), ``samples``, ``skipped_periods`` (deadlines the sender
     overslept: no ping sent), ``send_lateness_us``, ``rate_hz``, ``duration_s``, ``interface``,
     ``channel``, ``wait_strategy``, ``spin_us`` and the real-time settings each end got.
@@ -492,8 +546,10 @@ def _parser() -> argparse.ArgumentParser:
         description=(__doc__ or "")
         + "\nRoles: 'measure' runs both processes and prints the figures (one line, then the "
         "JSON); 'echo' and 'send' are the two children that measure starts.",
-        epilog="Figures: round_trip_us (ping sent to answer received, in the sender, every "
-        "answer), missed_samples (no answer before the next deadline), skipped_periods "
+        epilog="Figures: round_trip_us (ping sent to the answer's receive stamp, the moment it "
+        "was on the bus: what the loop's round trip measures; every answer), read_round_trip_us "
+        "(ping sent to the sender having read the answer: one process wake-up more), "
+        "missed_samples (no answer on the bus before the next deadline), skipped_periods "
         "(deadlines the sender overslept), send_lateness_us (send time after its deadline: "
         "the sleep's own jitter).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
