@@ -118,3 +118,57 @@ def test_combined_floor_keeps_both_round_trips() -> None:
     assert f["round_trip_us"] == {"p50": 100.0, "p99": 200.0}
     assert f["read_round_trip_us"] == {"p50": 150.0, "p99": 300.0}
     assert (f["samples"], f["missed_samples"], f["duration_s"]) == (10000, 6, 10.0)
+
+
+def test_the_floor_waits_as_the_loop_does_and_says_when_it_cannot() -> None:
+    from hil.orchestration.jitter import floor_wait_for, format_table
+    from hil.rt.floor import WAITS
+
+    assert floor_wait_for("block") == "blocking"
+    assert floor_wait_for("spin") == "busy"
+    assert floor_wait_for("hybrid") == "blocking"  # the floor has no hybrid wait
+    assert {floor_wait_for(w) for w in ("block", "hybrid", "spin")} <= set(WAITS)
+    stats = {q: 1.0 for q in ("p50", "p90", "p99", "p999", "max")}
+    run = {
+        "samples": 100,
+        "rate_hz": 1000.0,
+        "missed_samples": 0,
+        "late_commands": 0,
+        "skipped_samples": 0,
+        "overruns": 0,
+        "bus_load_pct": 30.0,
+        **{
+            key: stats
+            for key in (
+                "period_error_us",
+                "lateness_us",
+                "latency_us",
+                "round_trip_us",
+                "controller_compute_us",
+                "plant_compute_us",
+                "controller_handling_us",
+                "plant_handling_us",
+            )
+        },
+    }
+    fl = {
+        "interface": "hil_local",
+        "duration_s": 10.0,
+        "samples": 100,
+        "missed_samples": 0,
+        "round_trip_us": {"p50": 1.0, "p99": 2.0, "max": 3.0},
+        "wait_strategy": "blocking",
+    }
+    af = {
+        "missed_fraction": 0.0,
+        "floor_missed_fraction": 0.0,
+        "round_trip_p50_excess_us": 0.0,
+        "round_trip_p99_excess_us": 0.0,
+    }
+    same = format_table({"r": {**run, "against_floor": {**af, "same_wait_strategy": True}}}, fl)
+    differ = format_table(
+        {"r": {**run, "against_floor": {**af, "loop_wait": "hybrid", "same_wait_strategy": False}}},
+        fl,
+    )
+    assert "not the same strategy" not in same
+    assert "the loop waits 'hybrid', the floor 'blocking': not the same strategy" in differ

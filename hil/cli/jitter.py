@@ -18,9 +18,11 @@ from hil.bus.config import bus_config_from_args
 from hil.cli.run import add_run_options
 from hil.orchestration.jitter import (
     FIGURES,
+    FLOOR_WAIT,
     _per_sample,
     against_floor,
     combine_floors,
+    floor_wait_for,
     format_table,
 )
 from hil.orchestration.launch import run_one
@@ -43,7 +45,9 @@ def add_jitter_options(p: argparse.ArgumentParser) -> None:
         "--floor-duration-s",
         type=float,
         default=10.0,
-        help="length of the floor measurement before the loop (default 10; 0: skip it)",
+        help="length of the floor measurement before the loop, and again after it (default 10; "
+        "0: skip it). The floor waits as the loop does: blocking for --wait block, polling for "
+        "--wait spin; for --wait hybrid it blocks (the report says the strategies differ)",
     )
 
 
@@ -60,6 +64,9 @@ def cmd_jitter(args: argparse.Namespace) -> int:
     modes = {"off": [False], "on": [True], "both": [False, True]}[args.bus_timing_runs]
     floor: dict[str, Any] | None = None
     floors: list[dict[str, Any]] = []
+    # the floor waits as the loop does: blocking for --wait block, polling for --wait spin; the
+    # floor has no hybrid wait (it blocks, and against_floor says the strategies differ)
+    floor_wait = floor_wait_for(args.wait)
 
     def measure(when: str) -> None:
         _log.info(
@@ -73,6 +80,7 @@ def cmd_jitter(args: argparse.Namespace) -> int:
             rt=options_from_args(args),
             echo_cpus=parse_cpus(args.controller_cpus) or None,
             sender_cpus=parse_cpus(args.plant_cpus) or None,
+            wait=floor_wait,
         )
         fr = f["round_trip_us"]
         _log.info(
@@ -119,6 +127,8 @@ def cmd_jitter(args: argparse.Namespace) -> int:
         floor = combine_floors(floors)
         for t in runs.values():
             t["against_floor"] = against_floor(t, floor)
+            t["against_floor"]["loop_wait"] = args.wait
+            t["against_floor"]["same_wait_strategy"] = args.wait in FLOOR_WAIT
     doc = {**next(iter(runs.values())), "floor": floor, "runs": runs}
     (out / "timing.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     plot_timing(runs, arrays, out / "timing.png", FIGURES)

@@ -32,6 +32,16 @@ TABLE_FIGURES = (
 )
 
 
+#: the floor's wait strategy (``hil.rt.floor.WAITS``) for each of the loop's (``--wait``) that has
+#: one; the floor has no hybrid wait (a hybrid loop is measured against a blocking floor)
+FLOOR_WAIT = {"block": "blocking", "spin": "busy"}
+
+
+def floor_wait_for(loop_wait: str) -> str:
+    """How the floor waits when the loop waits ``loop_wait``: the same way where it can."""
+    return FLOOR_WAIT.get(loop_wait, "blocking")
+
+
 def combine_floors(floors: list[dict[str, Any]]) -> dict[str, Any]:
     """One floor from the measurements before and after the loop (the host drifts within
     minutes): samples and misses summed, round-trip percentiles averaged; each kept in
@@ -114,6 +124,12 @@ def format_table(runs: dict[str, dict[str, Any]], floor: dict[str, Any] | None =
                 f"{af['floor_missed_fraction'] * 100:.2f} %, round trip p50 "
                 f"{'-' if p50 is None else f'{p50:+.1f}'} us, p99 "
                 f"{'-' if p99 is None else f'{p99:+.1f}'} us"
+                + (
+                    f" (NOTE: the loop waits '{af.get('loop_wait')}', the floor "
+                    f"'{floor.get('wait_strategy')}': not the same strategy)"
+                    if floor is not None and af.get("same_wait_strategy") is False
+                    else ""
+                )
             )
         lines.append(f"  {'figure (us)':<40}{'p50':>9}{'p90':>9}{'p99':>9}{'p99.9':>9}{'max':>9}")
         for key, text in TABLE_FIGURES:
