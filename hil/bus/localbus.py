@@ -67,8 +67,9 @@ stamps +1.5-3.5 us). In a real
 1 kHz ping-pong each process sleeps between frames and its caches go cold: then the same Python
 costs 5-10x more (measured in the echo of a ping-pong: ``struct.unpack_from`` 5.6 us vs 0.5 hot,
 building the ``can.Message`` 9 us vs 1.1), which is why the floor round trip over this bus is
-~45 us above bare AF_UNIX sockets (p50 147-158 us against 104-108 us, benchmarks/bench_bus.py;
-udp_multicast 375-379 us) although the hot overhead is a few microseconds per frame. The two
+~30-45 us above bare AF_UNIX sockets (p50 89-92 us against 44-62 us to the answer's receive
+stamp, 131-132 against 74-103 until the sender had read it, benchmarks/bench_bus.py on
+2026-12-15; udp_multicast 182-183 / 273-281 us) although the hot overhead is a few microseconds per frame. The two
 ends of a ping-pong run one after the other on one vCPU (pinning them to two CPUs is slower
 here: cross-CPU wake-ups cost more), so every microsecond of either side is on the path.
 """

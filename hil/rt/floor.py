@@ -29,14 +29,15 @@ measurement nor gets its own scheduling, affinity or garbage collector changed.
 Besides python-can interfaces, ``--interface raw_unix`` (AF_UNIX datagram sockets) and
 ``raw_udp`` (loopback UDP) measure bare sockets without python-can: the transport's own floor.
 
-What was measured on the 2-vCPU reference VM (benchmarks/bench_bus.py, 20 s per case, two
-repeats, 2026-12-15): round trip p50 bare AF_UNIX 104-108 us, hil_local 147-158 us,
-udp_multicast 375-379 us. Waiting in ``select`` on the bus's fileno instead of a blocking
-``recv`` makes no difference (146-160 us); busy polling halves the round trip (78-92 us) but
-burns both CPUs and its tail depends on whoever else needs one (p99.9 0.3-1.1 ms, and ~7 ms p99
-in a run on a busier host), so blocking is the default. Spinning the last 100 us before each
-deadline halves the send lateness (p50 ~40 us instead of ~80, the sleep's own wake-up) but
-hardly changes the round trip (142-147 us): ``spin_us`` defaults to 0.
+What was measured on the 2-vCPU reference VM (benchmarks/bench_bus.py, 10 s per case, two runs,
+2026-12-15 20:11 and 20:27 UTC; p50 to the receive stamp, in brackets until read): hil_local
+89 / 92 us [132 / 131], bare AF_UNIX 44 / 62 [74 / 103], udp_multicast 183 / 182 [281 / 273].
+Waiting in ``select`` on the bus's fileno instead of a blocking ``recv`` makes no difference
+(89 / 102 us); busy polling halves the round trip (44 / 47 us) but burns both CPUs and its tail
+depends on whoever else needs one (earlier runs: p99.9 0.3-1.1 ms, ~7 ms p99 on a busier host),
+so blocking is the default. Spinning the last 100 us before each deadline halves the send
+lateness (p50 ~30-45 us instead of ~75, the sleep's own wake-up) but does not shorten the round
+trip (70 / 121 us): ``spin_us`` defaults to 0.
 
     python -m hil.rt.floor measure --interface hil_local --duration-s 5
 """
