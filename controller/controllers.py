@@ -178,6 +178,12 @@ class Controller:
         return bool(self._s[kernels.S_STARTED])
 
     @property
+    def trajectory_array(self) -> NDArray[np.float64] | None:
+        """The compiled trajectory :func:`controller.kernels.step_on_trajectory` takes (None for
+        a trajectory only Python can evaluate)."""
+        return self._traj
+
+    @property
     def arrays(self) -> tuple[NDArray[np.float64], ...]:
         """(nominal model, settings, observer matrices, state): what the kernels take."""
         return self._p, self._c, self._o, self._s

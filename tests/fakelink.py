@@ -31,6 +31,7 @@ class FakeLink:
         self.delay_ns = delay_ns
         ctrl = make_controller(controller, ControllerConfig(), Sine(), period_s)
         self.node = ControllerNode(ctrl, Codec(load_profile("default")), period_s)
+        self._codec = Codec(load_profile("default"))  # reads the sample counter of a frame
         self._queue: list[tuple[int, int, Frame]] = []
         self._seq = 0
         self.sent_positions = 0
@@ -41,7 +42,10 @@ class FakeLink:
         self.sent_positions += 1
         now = self.clock.now_ns()
         commands = self.node.on_frame(frame, now)
-        d = self.delay_ns(self.node.k)
+        # the delay of the answer to sample k, k from the frame (the node's own bookkeeping of
+        # the answer may wait until after_send: ControllerNode.on_frame)
+        sample = self._codec.decode(*frame).sample
+        d = self.delay_ns(0 if sample is None else sample)
         self.node.after_send(now + d)
         for c in commands:
             self._seq += 1

@@ -1,16 +1,20 @@
-"""The controller node's short path for the usual frame (``ControllerNode._answer_next``) against
-its general path: the same frames out and the same state, sample for sample, over a stream with
-every kind of irregularity the short path hands back to the general one."""
+"""The controller node's short path for the usual frame (``ControllerNode._answer_next``), both
+its forms (one compiled call, ``hil.nodes.fastpath``; and Python around three compiled calls,
+where the fused call does not apply), against its general path: the same frames out and the
+same state, sample for sample, over a stream with every kind of irregularity the short path
+hands back to the general one."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import pytest
 
 from controller import ControllerConfig, make_controller
 from controller.trajectory import Sine
 from hil.core.scenario import Scenario
+from hil.nodes import fastpath
 from hil.nodes.controller import ControllerNode
 from hil.nodes.plant import PlantEmulator
 from hil.wire.codec import Codec
@@ -21,12 +25,15 @@ from hil.wire.types import Frame
 SAMPLES = 1500
 
 
-def _node(short_path: bool) -> ControllerNode:
-    ctrl = make_controller("ofdesc", ControllerConfig(), Sine(), 1e-3)
+def _node(short_path: str, controller: str = "ofdesc") -> ControllerNode:
+    ctrl = make_controller(controller, ControllerConfig(), Sine(), 1e-3)
     node = ControllerNode(ctrl, Codec(load_profile("default")), 1e-3)
     assert node._next_position is not None  # the default profile has the short path
-    if not short_path:
-        node._next_position = None
+    assert node._fast is not None  # ... and its compiled form
+    if short_path == "python":
+        node._fast = None
+    elif short_path == "none":
+        node._next_position = node._fast = None
     return node
 
 
@@ -57,8 +64,25 @@ def _stream(k: int, y: float, sensor: Codec, telemetry: Codec, held: list[float]
     return frames
 
 
-def test_short_path_equals_the_general_path_sample_for_sample() -> None:
-    fast, slow = _node(True), _node(False)
+@pytest.mark.parametrize(
+    ("short_path", "controller", "edges"),
+    [
+        ("compiled", "ofdesc", False),
+        ("compiled", "pid", False),
+        ("compiled", "smc", False),
+        ("python", "ofdesc", False),
+        ("compiled", "ofdesc", True),
+        ("python", "ofdesc", True),
+    ],
+)
+def test_short_path_equals_the_general_path_sample_for_sample(
+    short_path: str, controller: str, edges: bool
+) -> None:
+    fast, slow = _node(short_path, controller), _node("none", controller)
+    if edges:  # soft limits the cylinder crosses, so that u1 is clamped at times (white box)
+        for node in (fast, slow):
+            node.soft_min_m, node.soft_max_m = -0.03, 0.03
+        fast._q[fastpath.Q_SOFT_MIN], fast._q[fastpath.Q_SOFT_MAX] = -0.03, 0.03
     taken = []
     real = fast._answer_next
 
@@ -68,6 +92,7 @@ def test_short_path_equals_the_general_path_sample_for_sample() -> None:
         return got
 
     fast._answer_next = counting  # type: ignore[method-assign]
+    armed = 0  # usual frames answered by the armed path (one call, bookkeeping deferred)
     emu = PlantEmulator(Scenario(duration_s=SAMPLES * 1e-3), Codec(load_profile("default")))
     sensor, telemetry = Codec(load_profile("default")), Codec(load_profile("default"))
     t_ns = 10_000_000
@@ -78,6 +103,7 @@ def test_short_path_equals_the_general_path_sample_for_sample() -> None:
             t_ns += 50_000
             a, b = fast.on_frame(frame, t_ns), slow.on_frame(frame, t_ns)
             assert a == b, f"sample {k}: {a} vs {b}"
+            armed += fast._fast_rx is not None
             for c in a:
                 emu.on_frame(c, 0.0)
             assert fast.after_send(t_ns + 1000) == slow.after_send(t_ns + 1000), k
@@ -87,7 +113,10 @@ def test_short_path_equals_the_general_path_sample_for_sample() -> None:
         t_ns += 1_000_000
     # the stream exercised the general path (faults, re-arming) and mostly the short one
     assert fast.counters.get("faults") >= 2 and fast.counters.get("rearms") >= 2
-    assert sum(taken) > 0.8 * SAMPLES and not all(taken)
+    assert sum(taken) + armed > 0.8 * SAMPLES and not all(taken)
+    assert (armed > 0.5 * SAMPLES) == (short_path == "compiled"), armed
+    if edges:
+        assert fast.counters.get("soft_limit_clamps") > 10
     for name in (
         "state",
         "k",

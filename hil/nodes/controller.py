@@ -17,9 +17,10 @@ import numpy as np
 
 from controller.controllers import Controller
 from hil.core.errors import DecodeError, EncodeError
+from hil.nodes import fastpath
 from hil.nodes.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
 from hil.wire.canbits import frame_bits, frame_bits_many
-from hil.wire.codec import Codec
+from hil.wire.codec import Codec, word_of
 from hil.wire.e2e import COUNTER_MODULUS, E2EStatus
 from hil.wire.frames import (
     GroupAssembler,
@@ -30,6 +31,7 @@ from hil.wire.frames import (
 )
 from hil.wire.types import SAMPLE_MODULUS, Frame, sample_delta
 from plant_emulator.errors import InvalidInput, ParameterError
+from plant_emulator.jit import direct
 
 CONTROLLER_STATE = {"INIT": 0, "ACTIVE": 1, "FAULT": 2, "HOLD": 3}
 #: Bit of each status value in the ``status_saturated`` mask (see the DBC's comment).
@@ -138,6 +140,9 @@ class ControllerSafety:
             raise ParameterError(f"bad controller safety settings: {self}")
 
 
+_ANSWERED = fastpath.ANSWERED
+
+
 class ControllerNode:
     """One controller on the bus: sample k in, the command answering k out."""
 
@@ -202,6 +207,44 @@ class ControllerNode:
             if "position_m" in names:
                 i_status = names.index("sensor_status") if "sensor_status" in names else -1
                 self._next_position = (dec, pm.name, names.index("position_m"), i_status)
+        # ... and answered in one compiled call (hil.nodes.fastpath) where the command is one
+        # message and the trajectory is compiled: the arguments of that call, bound once
+        self._fast: tuple[Any, ...] | None = None
+        self._q = np.zeros(fastpath.Q_SIZE)
+        # armed: the node's state is in _q too, and the next usual frame is answered by that one
+        # call alone, with the node's own bookkeeping of it deferred to after_send (_fast_rx: the
+        # receive time of the frame so answered, until then)
+        self._arm: tuple[Any, ...] | None = None
+        self._fast_rx: int | None = None
+        self._fast_frames: list[Frame] = []
+        # the control law alone is timed inside that call, in time-stamp counter ticks
+        self._cycles_per_ns: float | None = None
+        if self._next_position is not None and self._one_command and fastpath.available():
+            tr = controller.trajectory_array
+            if tr is not None:
+                dec, _, i_pos, i_status = self._next_position
+                enc = self._command_encoders[0][0]
+                itab, ftab = codec.kernel_tables()
+                q = self._q
+                q[fastpath.Q_MAX_INNOVATION] = self.safety.max_innovation_m
+                q[fastpath.Q_SOFT_MIN] = self.soft_min_m
+                q[fastpath.Q_SOFT_MAX] = self.soft_max_m
+                q[fastpath.Q_I_POSITION] = i_pos
+                q[fastpath.Q_I_STATUS] = i_status
+                q[fastpath.Q_MODE] = float(Mode.ACTIVE)
+                q[fastpath.Q_PERIOD] = period_s
+                self._cycles_per_ns = fastpath.cycles_per_ns()
+                self._fast = (
+                    fastpath.answer_next,
+                    enc,
+                    itab,
+                    ftab,
+                    dec.row,
+                    enc.row,
+                    *controller.arrays,
+                    tr,
+                    q,
+                )
         self.last_sample: int | None = None
         self.k = -1  # unwrapped index of the last answered sample
         self._first_k: int | None = None  # the first sample seen: --duration-s counts from it
@@ -296,9 +339,12 @@ class ControllerNode:
 
     def on_timeout(self, now_ns: int) -> list[Frame]:
         """Called when no frame came: FAULT and the safe command once the position is overdue."""
+        if self._fast_rx is not None:
+            self._apply_fast()
         deadline = self.deadline_ns()
         if deadline is None or now_ns < deadline:
             return []
+        self._arm = None  # the state changes here (and the safe command moves the alive counter)
         if self.state != "FAULT":
             self.supervisor.error(E2EStatus.NO_NEW_DATA, now_ns)
             self.counters.add("position_timeouts")
@@ -325,9 +371,27 @@ class ControllerNode:
     def on_frame(self, frame: Frame, t_rx_ns: int) -> list[Frame]:
         """A received frame -> the command frames to send now (maybe none).
 
-        Send them, then call :meth:`after_send` for the bookkeeping and the status frames."""
-        if self._post is not None:  # the caller did not call after_send: do it now
+        Send them, then call :meth:`after_send` for the bookkeeping and the status frames. The
+        usual frame may be answered by the armed one-call path, whose bookkeeping (``k``,
+        ``last_sample``, the counters, the record) waits until :meth:`after_send` (or the next
+        ``on_frame``/``on_timeout``): read the node's state after ``after_send``."""
+        if self._post is not None or self._fast_rx is not None:  # no after_send yet: do it now
             self.after_send()
+        arm = self._arm
+        if arm is not None:  # the usual frame again: one call, the bookkeeping after the send
+            kernel, frame_of, itab, ftab, dec_row, enc_row, p, c, o, s, tr, q, fid, ext, n = arm
+            data = frame[1]
+            if frame[0] == fid and frame[2] == ext and len(data) == n:
+                got, word = kernel(itab, ftab, dec_row, word_of(data), enc_row, p, c, o, s, tr, q)
+                if got == _ANSWERED:
+                    frames = [frame_of(word)]
+                    self._fast_rx = t_rx_ns
+                    self._fast_frames = frames
+                    return frames
+                self._arm = None
+                if got == fastpath.ENCODE_FAILED:
+                    return self._after_kernel(got, 0, t_rx_ns, self._last_y, 0)
+            self._arm = None  # anything else: the general path, with the state in step
         nxt = self._next_position
         if nxt is not None and frame[0] == nxt[0].frame_id and self.state == "ACTIVE":
             answer = self._answer_next(frame, t_rx_ns, nxt)
@@ -440,6 +504,36 @@ class ControllerNode:
             or len(data) != dec.length
         ):
             return None
+        fast = self._fast
+        if fast is not None:  # one compiled call: checks, control law, soft limits, encode
+            kernel, enc, itab, ftab, dec_row, enc_row, p, c, o, s, tr, q = fast
+            q[fastpath.Q_LAST_SAMPLE] = last_sample
+            q[fastpath.Q_PREV_ALIVE] = prev_alive
+            q[fastpath.Q_LAST_Y] = last_y
+            q[fastpath.Q_PREV_Y] = prev_y
+            q[fastpath.Q_NEXT_K] = self.k + 1
+            q[fastpath.Q_TX_ALIVE] = enc.alive
+            start = time.perf_counter_ns()
+            got, word = kernel(itab, ftab, dec_row, word_of(data), enc_row, p, c, o, s, tr, q)
+            compute = time.perf_counter_ns() - start  # the whole call, unless the law is timed
+            if got == fastpath.NOT_USUAL:
+                return None
+            if kernel is fastpath.answer_next:  # compiled now: its entry
+                kernel = direct(kernel)
+                self._fast = fast = (kernel, *fast[1:])
+            frames = self._after_kernel(got, word, t_rx_ns, last_y, compute)
+            if got == fastpath.ANSWERED and self._cycles_per_ns is not None:
+                # _q holds the state now: arm the one-call path (where the law can be timed
+                # inside the call: the armed path times nothing from Python)
+                self._arm = (
+                    kernel,
+                    enc.frame_of,
+                    *fast[2:],
+                    dec.frame_id,
+                    dec.is_extended,
+                    dec.length,
+                )
+            return frames
         status, sample, alive = dec.decode_into(data)
         if (
             status
@@ -454,6 +548,54 @@ class ControllerNode:
         predicted = last_y + (last_y - prev_y)
         if y == last_y or abs(y - predicted) > self.safety.max_innovation_m:
             return None  # may be frozen or implausible: the general path decides
+        self._taken(name, alive, y, last_y, predicted, t_rx_ns)
+        return self._answer(self.k + 1, sample, y, t_rx_ns)
+
+    def _after_kernel(
+        self,
+        got: int,
+        word: int,
+        t_rx_ns: int,
+        last_y: float | None,
+        compute: int,
+        sent: list[Frame] | None = None,
+    ) -> list[Frame]:
+        """The node's state changes for a usual frame the compiled call answered (``got``
+        ANSWERED, with the command ``word``, or ENCODE_FAILED), from what it left in ``_q``:
+        exactly the general path's (tests/test_controller_node.py). ``sent``: the command
+        frames already built and sent (the armed path), else they are built here."""
+        q = self._q
+        enc = self._command_encoders[0][0]
+        name = self._next_position[1]  # type: ignore[index]
+        sample, alive = int(q[fastpath.Q_SAMPLE]), int(q[fastpath.Q_ALIVE])
+        y = float(q[fastpath.Q_Y])
+        self._taken(name, alive, y, last_y, float(q[fastpath.Q_PREDICTED]), t_rx_ns)
+        u1, u2 = float(q[fastpath.Q_U1]), float(q[fastpath.Q_U2])
+        if q[fastpath.Q_CLAMPED]:
+            self.counters.add("soft_limit_clamps")
+        if self._cycles_per_ns is not None:  # the control law alone, as the general path
+            compute = round(q[fastpath.Q_LAW_CYCLES] / self._cycles_per_ns)
+        if got == fastpath.ANSWERED:
+            frames = sent if sent is not None else [enc.sent(word)]
+            self.state = "ACTIVE"
+        else:
+            frames, u1, u2 = self._unusable("EncodeError", sample)
+        k = self.k + 1
+        return self._answered(k, sample, y, t_rx_ns, k * self.period_s, u1, u2, frames, compute)
+
+    def _apply_fast(self) -> None:
+        """The bookkeeping of the frame the armed path answered (deferred until after the send)."""
+        t_rx_ns, self._fast_rx = self._fast_rx, None
+        assert t_rx_ns is not None
+        self._command_encoders[0][0].advance_alive()  # as building the frame with it would
+        self._after_kernel(fastpath.ANSWERED, 0, t_rx_ns, self._last_y, 0, self._fast_frames)
+
+    def _taken(
+        self, name: str, alive: int, y: float, last_y: float | None, predicted: float, t_rx_ns: int
+    ) -> None:
+        """The state changes of taking the usual frame (the general path's: classify OK,
+        _plausible True)."""
+        sup = self.supervisor
         sup.last_alive[name] = alive
         counts = sup.counts
         counts["OK"] = counts.get("OK", 0) + 1
@@ -463,7 +605,6 @@ class ControllerNode:
         self._implausible = 0
         self._prev_y, self._last_y = last_y, y
         self._last_valid_ns = t_rx_ns
-        return self._answer(self.k + 1, sample, y, t_rx_ns)
 
     def _plausible(self, y: float, d: int, k: int, t_ns: int) -> bool:
         """Freeze and jump checks of the sensor; False: do not use this sample (then
@@ -565,10 +706,31 @@ class ControllerNode:
             frames = self._command(sample, u1, u2, Mode.ACTIVE)
             self.state = "ACTIVE"
         except (InvalidInput, EncodeError) as exc:
-            self.counters.add(f"unusable_{type(exc).__name__}")
-            u1, u2 = 0.0, self.controller.model.u2_min_v
-            frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.HOLD))
-            self.state = "HOLD"
+            frames, u1, u2 = self._unusable(type(exc).__name__, sample)
+        return self._answered(k, sample, y, t_rx_ns, t, u1, u2, frames, compute)
+
+    def _unusable(self, why: str, sample: int) -> tuple[list[Frame], float, float]:
+        """The answer when the control law's output cannot be used: HOLD, counted."""
+        self.counters.add(f"unusable_{why}")
+        u1, u2 = 0.0, self.controller.model.u2_min_v
+        frames = encode_command(self.codec, ValveCommand(sample, u1, u2, Mode.HOLD))
+        self.state = "HOLD"
+        return frames, u1, u2
+
+    def _answered(
+        self,
+        k: int,
+        sample: int,
+        y: float,
+        t_rx_ns: int,
+        t: float,
+        u1: float,
+        u2: float,
+        frames: list[Frame],
+        compute: int,
+    ) -> list[Frame]:
+        """Sample k answered with ``frames``: the node's state; the bookkeeping waits until the
+        command is on its way (after_send)."""
         self.last_sample, self.k = sample, k
         self._last_frames = frames
         mode = Mode.ACTIVE if self.state == "ACTIVE" else Mode.HOLD
@@ -585,6 +747,8 @@ class ControllerNode:
 
         Called once the command frames are sent, so none of this delays the answer.
         """
+        if self._fast_rx is not None:
+            self._apply_fast()
         post, self._post = self._post, None
         if post is None:
             return []
@@ -746,6 +910,13 @@ def warm_up(codec: Any = None, controller: Any = None) -> float:
         twin.step(twin.period_s, 1e-6)
         twin.coast(1e-6, 1)
         twin.reference(0.0)
+        tr = twin.trajectory_array
+        if codec is not None and tr is not None and fastpath.available():  # the one call
+            itab, ftab = codec.kernel_tables()
+            # word 0 is never the usual frame (its CRC or its counters): nothing is stepped
+            p, c, o, s = twin.arrays
+            fastpath.answer_next(itab, ftab, 0, 0, 0, p, c, o, s, tr, np.zeros(fastpath.Q_SIZE))
+            fastpath.cycles()
     if codec is not None:
         codec.warm_up()
     return time.perf_counter() - t0

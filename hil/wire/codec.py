@@ -302,6 +302,13 @@ def _decode_kernel(
     return DEC_OK, int(sample), int(alive), -1, 0
 
 
+#: The codec's kernels, for compiled callers that compose them with other work in one call
+#: (``hil.nodes.fastpath``): take the tables from :meth:`Codec.kernel_tables` and the message
+#: rows from :attr:`MessageEncoder.row` / :attr:`MessageDecoder.row`.
+encode_kernel = _encode_kernel
+decode_kernel = _decode_kernel
+
+
 class _Bound:
     """What the Python side of :class:`Codec` needs of one message, resolved once."""
 
@@ -379,6 +386,12 @@ _new_frame = tuple.__new__  # NamedTuple construction without the Python-level _
 _INT64 = struct.Struct("<q")  # an 8-byte frame <-> the kernels' little-endian signed word
 
 
+def word_of(data: bytes) -> int:
+    """The kernels' little-endian signed word of a frame's bytes (:data:`decode_kernel`'s
+    ``word``)."""
+    return _INT64.unpack(data)[0] if len(data) == 8 else int.from_bytes(data, "little", signed=True)
+
+
 def _word(data: bytes, length: int) -> int:
     """The kernels' little-endian signed word of a frame's bytes (``length`` of them)."""
     return _INT64.unpack(data)[0] if length == 8 else int.from_bytes(data, "little", signed=True)
@@ -390,7 +403,7 @@ class MessageEncoder:
     Obtained from :meth:`Codec.message_encoder`; shares the codec's alive counter of the message.
     """
 
-    __slots__ = ("_bound", "_codec", "field_names", "name")
+    __slots__ = ("_bound", "_codec", "field_names", "name", "row", "values")
 
     def __init__(self, codec: Codec, bound: _Bound) -> None:
         self._codec = codec
@@ -398,6 +411,39 @@ class MessageEncoder:
         self.name = bound.name
         #: The logical fields, in the order :meth:`encode` takes their values.
         self.field_names: tuple[str, ...] = bound.field_names
+        #: The message's row in :meth:`Codec.kernel_tables` (for :data:`encode_kernel`).
+        self.row: int = bound.row
+        #: The codec's buffer of values going out (field order), for :data:`encode_kernel`.
+        self.values: np.ndarray = bound.tx
+
+    @property
+    def alive(self) -> int:
+        """The alive counter the next frame of this message carries (0 if it has none)."""
+        return self._codec._alive[self._bound.index]
+
+    def sent(self, word: int) -> Frame:
+        """The frame of a word :data:`encode_kernel` returned with status 0 for this message and
+        :attr:`alive`; moves the alive counter on, as :meth:`encode` does."""
+        self.advance_alive()
+        return self.frame_of(word)
+
+    def frame_of(self, word: int) -> Frame:
+        """The frame of a word :data:`encode_kernel` returned with status 0 (no counter moves:
+        pair it with :meth:`advance_alive`)."""
+        b = self._bound
+        data = (
+            _INT64.pack(word)
+            if b.length == 8
+            else (word & b.byte_mask).to_bytes(b.length, "little")
+        )
+        return _new_frame(Frame, (b.frame_id, data, b.is_extended))
+
+    def advance_alive(self) -> None:
+        """Move this message's alive counter on, as sending one frame of it does."""
+        b = self._bound
+        if b.has_alive:
+            c = self._codec
+            c._alive[b.index] = (c._alive[b.index] + 1) % COUNTER_MODULUS
 
     def encode(self, values: Sequence[float] | np.ndarray, sample: int | None = None) -> Frame:
         """The frame of ``values`` (one per field, in :attr:`field_names` order).
@@ -426,7 +472,16 @@ class MessageDecoder:
     error and its reason (the rare path).
     """
 
-    __slots__ = ("_bound", "_codec", "field_names", "frame_id", "is_extended", "length", "values")
+    __slots__ = (
+        "_bound",
+        "_codec",
+        "field_names",
+        "frame_id",
+        "is_extended",
+        "length",
+        "row",
+        "values",
+    )
 
     def __init__(self, codec: Codec, bound: _Bound) -> None:
         self._codec = codec
@@ -438,6 +493,14 @@ class MessageDecoder:
         self.field_names: tuple[str, ...] = bound.field_names
         #: The SI values of the last frame decoded with status 0 (the codec's own buffer).
         self.values: np.ndarray = bound.rx
+        #: The message's row in :meth:`Codec.kernel_tables` (for :data:`decode_kernel`).
+        self.row: int = bound.row
+
+    @staticmethod
+    def word(data: bytes) -> int:
+        """The kernels' little-endian signed word of a frame's bytes (its length checked by the
+        caller)."""
+        return _word(data, len(data))
 
     def decode_into(self, data: bytes) -> tuple[int, int, int]:
         """(status, sample, alive) of ``data`` (this message's bytes, of its length): status 0
@@ -490,6 +553,11 @@ class Codec:
         self._encode_entry = _entry_point(_encode_kernel)
         self._decode_entry = _entry_point(_decode_kernel)
         return time.perf_counter() - t0
+
+    def kernel_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """(integer table, float table) of the compiled profile: the first two arguments of
+        :data:`encode_kernel` and :data:`decode_kernel` (read-only)."""
+        return self._itab, self._ftab
 
     def messages(self, group: str) -> tuple[CompiledMessage, ...]:
         return self._groups[group]
