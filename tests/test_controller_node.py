@@ -141,3 +141,21 @@ def test_short_path_equals_the_general_path_sample_for_sample(
         if col == "controller_compute_ns":  # measured time, not state
             continue
         np.testing.assert_array_equal(fa[col], sa[col], err_msg=col)
+
+
+def test_the_result_includes_an_armed_answer_whose_bookkeeping_is_pending() -> None:
+    """A node stopped between on_frame and after_send (an error in the send) still reports
+    the sample it answered, as the general path, whose state changes come at once, does."""
+    fast, slow = _node("compiled"), _node("none")
+    sensor = Codec(load_profile("default"))
+    emu = PlantEmulator(Scenario(duration_s=0.2), Codec(load_profile("default")))
+    for k in range(100):
+        (frame,) = encode_position(sensor, PositionSample(k, float(emu.x[0]) + 1e-6 * k, 0))
+        a, b = fast.on_frame(frame, k * 1_000_000), slow.on_frame(frame, k * 1_000_000)
+        assert a == b
+        if k < 99:  # the last one: no after_send
+            fast.after_send(k * 1_000_000 + 1000)
+            slow.after_send(k * 1_000_000 + 1000)
+    assert fast._fast_rx is not None  # answered by the armed path, its bookkeeping pending
+    assert fast.result() == slow.result()
+    assert fast.result()["last_k"] == 99

@@ -804,6 +804,8 @@ class ControllerNode:
         return frames
 
     def result(self) -> dict[str, Any]:
+        if self._fast_rx is not None:  # an armed answer's bookkeeping still pending
+            self._apply_fast()
         return {
             "answered": self.answered,  # every sample answered, whatever the command
             "answered_active": self.answered_active,  # ... by the control law (mode ACTIVE)
