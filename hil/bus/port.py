@@ -46,6 +46,15 @@ def _spin_until(now_ns: Callable[[], int]) -> Callable[[int], None]:
     return wait
 
 
+def stamp_to_monotonic_ns(epoch_s: float, epoch_offset_ns: int) -> int:
+    """An interface's receive stamp (``Message.timestamp``, epoch seconds) on CLOCK_MONOTONIC,
+    given ``time.time_ns() - time.monotonic_ns()``; the time it is read where the stamp is
+    unusable (0, in the future, or over a second old)."""
+    now = time.monotonic_ns()
+    t = round(epoch_s * 1e9) - epoch_offset_ns if epoch_s else now
+    return t if now - 1_000_000_000 < t <= now else now
+
+
 class BusPort:
     """A python-can bus seen as frames, with counters, bit accounting and an optional record.
 
@@ -163,11 +172,7 @@ class BusPort:
         if msg is None:
             return None
         frame, ts = msg
-        now = time.monotonic_ns()
-        t = round(ts * 1e9) - self._epoch_offset_ns if ts else now
-        if not now - 1_000_000_000 < t <= now:
-            t = now
-        return frame, t
+        return frame, stamp_to_monotonic_ns(ts, self._epoch_offset_ns)
 
     def _recv_timed(self, timeout_s: float) -> Frame | None:
         deadline = self._now_ns() + int(max(timeout_s, 0.0) * 1e9)

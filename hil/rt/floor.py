@@ -65,6 +65,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from hil.bus.config import BusConfig, add_bus_options, parse_bus_kwargs, resolve_bus_config
+from hil.bus.port import stamp_to_monotonic_ns
 from hil.core.errors import BusError, HilError, ParameterError, PeerTimeout
 from hil.rt.settings import RealtimeOptions, add_rt_options, apply_realtime, options_from_args
 
@@ -101,16 +102,7 @@ class Transport(Protocol):
     def close(self) -> None: ...
 
 
-_EPOCH_OFFSET_NS = time.time_ns() - time.monotonic_ns()
-
-
-def _stamp_ns(epoch_s: float) -> int:
-    """An interface's receive stamp (epoch seconds) on CLOCK_MONOTONIC, as
-    :meth:`hil.bus.port.BusPort.recv_stamped` converts it: the read time where the stamp is
-    unusable (0, in the future, or over a second old)."""
-    now = time.monotonic_ns()
-    t = round(epoch_s * 1e9) - _EPOCH_OFFSET_NS if epoch_s else now
-    return t if now - NS < t <= now else now
+_EPOCH_OFFSET_NS = time.time_ns() - time.monotonic_ns()  # for the interfaces' epoch stamps
 
 
 class CanTransport:
@@ -166,7 +158,7 @@ class CanTransport:
             else:
                 arb, data, ts = got.arbitration_id, got.data, got.timestamp
             if arb == self.rx_id and len(data) == 8:
-                self.stamp_ns = _stamp_ns(ts)
+                self.stamp_ns = stamp_to_monotonic_ns(ts, _EPOCH_OFFSET_NS)
                 return int.from_bytes(data, "little")
             # anything else (an interface echoing our own frames back): ignore, wait on
 

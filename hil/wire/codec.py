@@ -389,7 +389,7 @@ _INT64 = struct.Struct("<q")  # an 8-byte frame <-> the kernels' little-endian s
 def word_of(data: bytes) -> int:
     """The kernels' little-endian signed word of a frame's bytes (:data:`decode_kernel`'s
     ``word``)."""
-    return _INT64.unpack(data)[0] if len(data) == 8 else int.from_bytes(data, "little", signed=True)
+    return _word(data, len(data))
 
 
 def _word(data: bytes, length: int) -> int:
@@ -403,7 +403,7 @@ class MessageEncoder:
     Obtained from :meth:`Codec.message_encoder`; shares the codec's alive counter of the message.
     """
 
-    __slots__ = ("_bound", "_codec", "field_names", "name", "row", "values")
+    __slots__ = ("_bound", "_codec", "field_names", "name", "row")
 
     def __init__(self, codec: Codec, bound: _Bound) -> None:
         self._codec = codec
@@ -413,8 +413,6 @@ class MessageEncoder:
         self.field_names: tuple[str, ...] = bound.field_names
         #: The message's row in :meth:`Codec.kernel_tables` (for :data:`encode_kernel`).
         self.row: int = bound.row
-        #: The codec's buffer of values going out (field order), for :data:`encode_kernel`.
-        self.values: np.ndarray = bound.tx
 
     @property
     def alive(self) -> int:
@@ -495,12 +493,6 @@ class MessageDecoder:
         self.values: np.ndarray = bound.rx
         #: The message's row in :meth:`Codec.kernel_tables` (for :data:`decode_kernel`).
         self.row: int = bound.row
-
-    @staticmethod
-    def word(data: bytes) -> int:
-        """The kernels' little-endian signed word of a frame's bytes (its length checked by the
-        caller)."""
-        return _word(data, len(data))
 
     def decode_into(self, data: bytes) -> tuple[int, int, int]:
         """(status, sample, alive) of ``data`` (this message's bytes, of its length): status 0
