@@ -148,8 +148,9 @@ def test_the_emulators_warm_up_compiles_every_kernel_its_loop_calls() -> None:
 
     def signatures() -> dict[str, int]:
         return {
-            name: len(obj.signatures)
-            for name, obj in vars(plant_kernels).items()
+            f"{mod.__name__}.{name}": len(obj.signatures)
+            for mod in (plant_kernels, plant_node)
+            for name, obj in vars(mod).items()
             if hasattr(obj, "signatures")
         }
 
@@ -170,6 +171,46 @@ def test_the_emulators_warm_up_compiles_every_kernel_its_loop_calls() -> None:
             emu.on_frame(frames[0], 2e-4 * (k % 3))  # mid-interval switches too
             emu.finish_interval()
     assert signatures() == before
+
+
+@pytest.mark.skipif(
+    os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="the counter needs the compiler"
+)
+def test_the_emulators_compute_is_its_physics_timed_inside_the_call() -> None:
+    """The emulator times the physics of the common interval inside the compiled call (the
+    time-stamp counter, ``hil.nodes.tsc``): the same states and energies as the call timed from
+    Python, and per sample a compute time above zero and below the whole interval step that
+    contains it (a wrong tick conversion, say ticks taken for ns on a 2-4 GHz counter, breaks
+    the second)."""
+    from hil.core.scenario import Scenario
+    from hil.nodes import plant as plant_node
+    from hil.nodes import tsc
+    from hil.wire.codec import Codec
+    from hil.wire.frames import Mode, ValveCommand, encode_command
+    from hil.wire.profile import load_profile
+
+    runs = []
+    for timed in (True, False):
+        codec = Codec(load_profile("default"))
+        emu = plant_node.PlantEmulator(Scenario(duration_s=0.2), codec)
+        assert (emu._ticks_per_ns is not None) == (tsc.cycles_per_ns() is not None)
+        if not timed:
+            emu._ticks_per_ns = None
+        tx = Codec(load_profile("default"))
+        for k in range(emu.n):
+            emu.sensor_frames()
+            u1 = 0.5 * np.sin(20.0 * k * emu.period_s)
+            emu.on_frame(encode_command(tx, ValveCommand(k, u1, 3.0, Mode.ACTIVE))[0], 1e-4)
+            emu.finish_interval()
+        runs.append(emu)
+    timed_emu, plain = runs
+    np.testing.assert_array_equal(timed_emu.recorder.states, plain.recorder.states)
+    np.testing.assert_array_equal(timed_emu.energy, plain.energy)
+    if timed_emu._ticks_per_ns is None:
+        pytest.skip("no usable time-stamp counter here: the emulator times from Python")
+    compute, handling = timed_emu.compute_ns, timed_emu.handling_ns
+    assert np.all(compute > 0)
+    assert np.all(compute < handling)
 
 
 _CHILD_LOOP = """

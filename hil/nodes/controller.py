@@ -17,7 +17,7 @@ import numpy as np
 
 from controller.controllers import Controller
 from hil.core.errors import DecodeError, EncodeError
-from hil.nodes import fastpath
+from hil.nodes import fastpath, tsc
 from hil.nodes.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
 from hil.wire.canbits import frame_bits, frame_bits_many
 from hil.wire.codec import Codec, word_of
@@ -219,7 +219,7 @@ class ControllerNode:
         self._fast_frames: list[Frame] = []
         # the control law alone is timed inside that call, in time-stamp counter ticks
         self._cycles_per_ns: float | None = None
-        if self._next_position is not None and self._one_command and fastpath.available():
+        if self._next_position is not None and self._one_command and tsc.available():
             tr = controller.trajectory_array
             if tr is not None:
                 dec, _, i_pos, i_status = self._next_position
@@ -233,7 +233,7 @@ class ControllerNode:
                 q[fastpath.Q_I_STATUS] = i_status
                 q[fastpath.Q_MODE] = float(Mode.ACTIVE)
                 q[fastpath.Q_PERIOD] = period_s
-                self._cycles_per_ns = fastpath.cycles_per_ns()
+                self._cycles_per_ns = tsc.cycles_per_ns()
                 self._fast = (
                     fastpath.answer_next,
                     enc,
@@ -913,12 +913,12 @@ def warm_up(codec: Any = None, controller: Any = None) -> float:
         twin.coast(1e-6, 1)
         twin.reference(0.0)
         tr = twin.trajectory_array
-        if codec is not None and tr is not None and fastpath.available():  # the one call
+        if codec is not None and tr is not None and tsc.available():  # the one call
             itab, ftab = codec.kernel_tables()
             # word 0 is never the usual frame (its CRC or its counters): nothing is stepped
             p, c, o, s = twin.arrays
             fastpath.answer_next(itab, ftab, 0, 0, 0, p, c, o, s, tr, np.zeros(fastpath.Q_SIZE))
-            fastpath.cycles()
+            tsc.cycles()
     if codec is not None:
         codec.warm_up()
     return time.perf_counter() - t0

@@ -23,7 +23,7 @@ command-out time was p50 43-56 us, of which the control law about 3. Armed, it w
 against 156-162 us without it).
 
 The control law is timed inside the call with the CPU's time-stamp counter (LLVM's
-readcyclecounter, rdtsc on x86-64; :func:`cycles_per_ns` calibrates it): 2.8-3.4 us p50 in the
+readcyclecounter, rdtsc on x86-64: :mod:`hil.nodes.tsc`): 2.8-3.4 us p50 in the
 running controller, where timing the same law from Python gave 7.8-9.6 us (the call into the
 kernel included).
 
@@ -34,17 +34,11 @@ exact in a float64.
 
 from __future__ import annotations
 
-import functools
-import time
-from typing import Any
-
-import numba
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.core.extending import intrinsic
+from numba import njit
 
 from controller.kernels import step_on_trajectory
+from hil.nodes.tsc import counter
 from hil.wire.codec import decode_kernel, encode_kernel
 from hil.wire.e2e import COUNTER_MODULUS
 from hil.wire.types import SAMPLE_MODULUS
@@ -83,46 +77,6 @@ Q_SIZE = Q_TX + 8
 NOT_USUAL = 0  # not the usual frame: nothing changed, the general path decides
 ANSWERED = 1  # answered; the command's word is the second value
 ENCODE_FAILED = 2  # the controller stepped but the command does not encode: the node's HOLD
-
-
-@intrinsic
-def _cycles(typingctx: Any) -> Any:
-    """The CPU's time-stamp counter (LLVM's readcyclecounter: rdtsc on x86-64), to time the
-    control law inside the one call, as the general path times it from Python."""
-    sig = types.int64()
-
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        fn = builder.module.declare_intrinsic(
-            "llvm.readcyclecounter", fnty=ir.FunctionType(ir.IntType(64), [])
-        )
-        return builder.call(fn, [])
-
-    return sig, codegen
-
-
-@njit(cache=True)
-def cycles() -> int:
-    """:func:`_cycles` from Python (calibration)."""
-    return _cycles()  # type: ignore[call-arg]
-
-
-def available() -> bool:
-    """False under ``NUMBA_DISABLE_JIT=1``: the time-stamp counter intrinsic needs the compiler
-    (the node then answers on its Python path, which runs the same kernels as Python)."""
-    return not numba.config.DISABLE_JIT  # type: ignore[attr-defined]
-
-
-@functools.lru_cache(maxsize=1)
-def cycles_per_ns(duration_s: float = 0.02) -> float | None:
-    """Ticks of :func:`cycles` per CLOCK_MONOTONIC ns, measured over ``duration_s``; None where
-    the counter does not run at a constant, plausible rate (then the node times the whole call
-    from Python instead). On x86-64 with ``constant_tsc`` the rate is the TSC's (2.0 on the
-    reference VM). Measured once per process."""
-    c0, t0 = cycles(), time.monotonic_ns()
-    time.sleep(duration_s)
-    c1, t1 = cycles(), time.monotonic_ns()
-    rate = (c1 - c0) / max(t1 - t0, 1)
-    return rate if 0.1 < rate < 20.0 else None
 
 
 @njit(cache=True, error_model="numpy")
@@ -164,9 +118,9 @@ def answer_next(
     t = q[Q_NEXT_K] * q[Q_PERIOD]  # as the node computes it: k * period_s
     if not (np.isfinite(y) and np.isfinite(t)):
         return NOT_USUAL, 0  # the general path refuses it (InvalidInput)
-    c0: int = _cycles()  # type: ignore[call-arg]
+    c0: int = counter()  # type: ignore[call-arg]
     u1, u2 = step_on_trajectory(p, c, o, s, tr, t, y)
-    q[Q_LAW_CYCLES] = _cycles() - c0
+    q[Q_LAW_CYCLES] = counter() - c0
     clamped = (y >= q[Q_SOFT_MAX] and u1 > 0.0) or (y <= q[Q_SOFT_MIN] and u1 < 0.0)
     if clamped:
         u1 = 0.0  # never drive further out of the stroke

@@ -35,12 +35,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from hil.core.clock import NS, POLICIES, Clock, MonotonicClock, Schedule
 from hil.core.errors import DecodeError, EncodeError, PeerTimeout
 from hil.core.records import PlantRecorder
 from hil.core.scenario import Scenario
 from hil.faults.plant import PlantFaults
+from hil.nodes import tsc
 from hil.nodes.supervision import USABLE, Counters, RateLimitedLog, StreamSupervisor, TrustPolicy
 from hil.wire.canbits import frame_bits, frame_bits_many
 from hil.wire.codec import Codec
@@ -65,6 +67,35 @@ from plant_emulator.params import PlantParams
 __all__ = ["Counters", "PlantEmulator", "PlantRunSettings", "ValveSafety", "run_plant"]
 
 MODES = ("realtime", "lockstep")
+
+
+@njit(cache=True, error_model="numpy")
+def _timed_interval2(
+    model: int,
+    k: int,
+    t0: float,
+    n_sub: int,
+    x: np.ndarray,
+    j_switch: int,
+    u1a: float,
+    u2a: float,
+    u1b: float,
+    u2b: float,
+    p: np.ndarray,
+    h: float,
+    energy: np.ndarray,
+    rec_t: np.ndarray,
+    rec_x: np.ndarray,
+    rec_u: np.ndarray,
+) -> int:
+    """:func:`plant_emulator.kernels.advance_interval2`, returning the time-stamp counter ticks
+    the physics took (:mod:`hil.nodes.tsc`): the emulator's compute per sample without the
+    call's entry, which on a cold cache costs as much again (16 arguments, 6 arrays)."""
+    c0: int = tsc.counter()  # type: ignore[call-arg]
+    plant_kernels.advance_interval2(
+        model, k, t0, n_sub, x, j_switch, u1a, u2a, u1b, u2b, p, h, energy, rec_t, rec_x, rec_u
+    )
+    return tsc.counter() - c0
 
 
 @dataclass(frozen=True)
@@ -119,6 +150,9 @@ class PlantEmulator:
         self._pp = params_array(self.params)
         self._interval = plant_kernels.advance_interval
         self._interval2 = plant_kernels.advance_interval2
+        # the physics of the common interval timed inside its call (None: timed from Python)
+        self._ticks_per_ns = tsc.cycles_per_ns()
+        self._timed2 = _timed_interval2
         # the rig: per-command transport delays (sub-steps) and the sensor (scenario.rig)
         self.rig = scenario.rig
         self._q1, self._q2 = scenario.rig.delay_substeps(
@@ -161,7 +195,9 @@ class PlantEmulator:
         self.cmd_rx_ns = np.zeros(self.n, dtype=np.int64)
         self.sensor_tx_ns = np.zeros(self.n, dtype=np.int64)  # 0: never sent (skipped)
         self.deadline_ns = np.zeros(self.n, dtype=np.int64)
-        self.compute_ns = np.zeros(self.n, dtype=np.int64)  # the compiled physics call
+        # the physics per sample: timed inside the compiled call where the time-stamp counter
+        # is usable (the common interval), else the compiled call timed from Python
+        self.compute_ns = np.zeros(self.n, dtype=np.int64)
         self.handling_ns = np.zeros(self.n, dtype=np.int64)  # finish_interval as a whole
         self.switch_s = np.full(self.n, np.nan)
         self.slips: Any = None  # the realtime loop's Slips, once it ran
@@ -468,8 +504,7 @@ class PlantEmulator:
         ):  # the common case, no arrays to fill: at most one switch (the answer)
             rec = self.recorder
             j, new = pending[0] if pending else (self.n_sub, u)
-            t_kernel = time.perf_counter_ns()
-            self._interval2(
+            args = (
                 self.model.model_id,
                 k,
                 k * self.period_s,
@@ -487,12 +522,21 @@ class PlantEmulator:
                 rec.states,
                 rec.u,
             )
-            done = time.perf_counter_ns()
-            if self._interval2 is plant_kernels.advance_interval2:  # compiled now: its entry
-                self._interval2 = direct(plant_kernels.advance_interval2)
+            if self._ticks_per_ns is not None:
+                ticks = self._timed2(*args)
+                done = time.perf_counter_ns()
+                if self._timed2 is _timed_interval2:  # compiled now: its entry
+                    self._timed2 = direct(_timed_interval2)
+                self.compute_ns[k] = int(ticks / self._ticks_per_ns)
+            else:
+                t_kernel = time.perf_counter_ns()
+                self._interval2(*args)
+                done = time.perf_counter_ns()
+                if self._interval2 is plant_kernels.advance_interval2:  # compiled now: its entry
+                    self._interval2 = direct(plant_kernels.advance_interval2)
+                self.compute_ns[k] = done - t_kernel
             self._pending = []
             self._u = self.applied = new
-            self.compute_ns[k] = done - t_kernel
             self.handling_ns[k] = done - start
             self.k += 1
             self._watchdog()
@@ -915,6 +959,10 @@ def warm_up(codec: Any = None) -> float:
         plant_kernels.advance_interval2(
             mid, 0, 0.0, 2, x, 1, 0.1, 2.0, 0.2, 2.0, p, 1e-4, energy, rec_t, rec_x, rec_u
         )
+        if tsc.available():
+            _timed_interval2(
+                mid, 0, 0.0, 2, x, 1, 0.1, 2.0, 0.2, 2.0, p, 1e-4, energy, rec_t, rec_x, rec_u
+            )
         bounds, u1s, u2s = np.zeros(8, dtype=np.int64), np.zeros(8), np.zeros(8)
         bounds[1] = 1
         plant_kernels.advance_interval(
