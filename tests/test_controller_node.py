@@ -14,7 +14,7 @@ import pytest
 from controller import ControllerConfig, make_controller
 from controller.trajectory import Sine
 from hil.core.scenario import Scenario
-from hil.nodes import fastpath
+from hil.nodes import fastpath, tsc
 from hil.nodes.controller import ControllerNode
 from hil.nodes.plant import PlantEmulator
 from hil.wire.codec import Codec
@@ -61,6 +61,8 @@ def _stream(k: int, y: float, sensor: Codec, telemetry: Codec, held: list[float]
         frames = frames + encode_position(sensor, PositionSample(k % 65536, y, 0))
     if k == 1100:  # the valve reports FAULT
         frames = frames + telemetry.encode("telemetry", {"valve_state": int(ValveState.FAULT)})
+    elif k % 10 == 3:  # the valve's usual report, as the emulator sends every 10th sample
+        frames = frames + telemetry.encode("telemetry", {"valve_state": int(ValveState.ACTIVE)})
     return frames
 
 
@@ -159,3 +161,29 @@ def test_the_result_includes_an_armed_answer_whose_bookkeeping_is_pending() -> N
     assert fast._fast_rx is not None  # answered by the armed path, its bookkeeping pending
     assert fast.result() == slow.result()
     assert fast.result()["last_k"] == 99
+
+
+@pytest.mark.skipif(not tsc.available(), reason="the one call needs the compiler")
+def test_the_valves_usual_report_leaves_the_armed_path_armed() -> None:
+    """The emulator's telemetry (every 10th sample) is handled by the general path but changes
+    nothing the one call checks: the next position frame is answered by the armed call (it took
+    the slower short path once per report, p90 of the handling 42-50 us against p50 15). A
+    report of FAULT does disarm it: the node leaves ACTIVE and answers by the general path."""
+    node = _node("compiled")
+    sensor, telemetry = Codec(load_profile("default")), Codec(load_profile("default"))
+    emu = PlantEmulator(Scenario(duration_s=0.1), Codec(load_profile("default")))
+    armed_after_report = []
+    for k in range(60):
+        (frame,) = encode_position(sensor, PositionSample(k, float(emu.x[0]) + 1e-6 * k, 0))
+        out = node.on_frame(frame, k * 1_000_000)
+        assert len(out) == 1
+        if k > 5 and k % 10 == 4:
+            armed_after_report.append(node._fast_rx is not None)
+        node.after_send(k * 1_000_000 + 1000)
+        if k % 10 == 3:  # the report, between two samples
+            for f in telemetry.encode("telemetry", {"valve_state": int(ValveState.ACTIVE)}):
+                assert node.on_frame(f, k * 1_000_000 + 500_000) == []
+    assert armed_after_report and all(armed_after_report)
+    for f in telemetry.encode("telemetry", {"valve_state": int(ValveState.FAULT)}):
+        node.on_frame(f, 60 * 1_000_000 + 500_000)
+    assert node.state != "ACTIVE" and node._arm is None

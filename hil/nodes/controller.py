@@ -378,6 +378,7 @@ class ControllerNode:
         if self._post is not None or self._fast_rx is not None:  # no after_send yet: do it now
             self.after_send()
         arm = self._arm
+        keep = None  # armed, and not the position frame: armed again if it proves harmless
         if arm is not None:  # the usual frame again: one call, the bookkeeping after the send
             kernel, frame_of, itab, ftab, dec_row, enc_row, p, c, o, s, tr, q, fid, ext, n = arm
             data = frame[1]
@@ -391,6 +392,8 @@ class ControllerNode:
                 self._arm = None
                 if got == fastpath.ENCODE_FAILED:
                     return self._after_kernel(got, 0, t_rx_ns, self._last_y, 0)
+            else:
+                keep = arm if frame[0] != fid else None
             self._arm = None  # anything else: the general path, with the state in step
         nxt = self._next_position
         if nxt is not None and frame[0] == nxt[0].frame_id and self.state == "ACTIVE":
@@ -406,8 +409,12 @@ class ControllerNode:
             return []
         if part.group == "telemetry":
             self._telemetry(part.fields, t_rx_ns)
+            if keep is not None and self.state == "ACTIVE":  # the valve's report, no fault:
+                self._arm = keep  # nothing the one call checks changed (every 10th sample)
             return []
         if part.message not in self._position_names:
+            if keep is not None and self.state == "ACTIVE":
+                self._arm = keep
             return []  # other nodes' frames: not an input of the controller
         if part.sample is not None and self.last_sample is not None:
             d = sample_delta(part.sample, self.last_sample)
