@@ -6,9 +6,10 @@ import uuid
 import can
 import pytest
 
-from hil.faults.bus import FaultInjectionBus
+from hil.bus.config import BusConfig
+from hil.faults.bus import FaultInjectionBus, with_faults
 from hil.faults.plant import PlantFaults
-from hil.faults.spec import parse_faults, rules_to_spec
+from hil.faults.spec import node_seed, parse_faults, rules_to_spec
 from plant_emulator.errors import ParameterError
 
 
@@ -118,6 +119,34 @@ def test_probability_is_seeded_and_reproducible() -> None:
             rx.shutdown()
     assert counts[0] == counts[1]
     assert 100 < len(counts[0]) < 180  # about 70 % of 200 pass
+
+
+def test_the_plant_and_the_controller_draw_independently_from_one_seed() -> None:
+    """``--fault-seed`` seeds each node's bus apart (``node_seed``): with ``p=0.1`` on both, the
+    frames both drop at the same index are about p^2 of them, not all of them. When both
+    processes seeded their generator with the seed itself, the two sequences of drops were the
+    same, and a position lost by the plant made the controller lose its next command."""
+    dropped = {}
+    for node, frame_id in (("plant", 0x100), ("controller", 0x110)):
+        rules = parse_faults(f"drop:id=0x{frame_id:x},p=0.1")
+        cfg = with_faults(
+            BusConfig("virtual", f"seeds-{uuid.uuid4().hex[:8]}"), rules, 1, None, node
+        )
+        assert cfg.interface == "hil_faults"
+        tx = can.Bus(interface=cfg.interface, channel=cfg.channel, **cfg.kwargs)
+        rx = can.Bus(interface="virtual", channel=cfg.channel)
+        try:
+            for i in range(2000):
+                tx.send(can.Message(arbitration_id=frame_id, data=i.to_bytes(2, "little")))
+            passed = {int.from_bytes(m.data, "little") for m in _drain(rx)}
+        finally:
+            tx.shutdown()
+            rx.shutdown()
+        dropped[node] = set(range(2000)) - passed
+    assert all(120 < len(d) < 280 for d in dropped.values())  # about 10 % each
+    both = len(dropped["plant"] & dropped["controller"])
+    assert both < 60  # independent: about 20 (identical streams: every one, about 200)
+    assert node_seed(1, "plant") == node_seed(1, "plant") != node_seed(2, "plant")
 
 
 def test_delay_holds_frames_back() -> None:

@@ -83,6 +83,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
         rules,
         args.fault_seed,
         out_dir / "faults_controller.json" if out_dir else None,
+        "controller",
     )
     ids = {(m.frame_id, m.is_extended) for m in codec.messages("position")}
     ids |= {

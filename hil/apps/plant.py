@@ -24,7 +24,7 @@ from hil.core.rig import rig_settings
 from hil.core.signals import StopFlag
 from hil.faults.bus import with_faults
 from hil.faults.plant import PlantFaults
-from hil.faults.spec import parse_faults, senders_for
+from hil.faults.spec import node_seed, parse_faults, senders_for
 from hil.nodes.plant import PlantEmulator, PlantRunSettings, run_plant, warm_up
 from hil.rt.settings import (
     apply_realtime,
@@ -49,7 +49,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rules = [r for r in parse_faults(args.faults, senders_for(codec)) if r.node == "plant"]
     bus_cfg = with_faults(
-        bus_config_from_args(args), rules, args.fault_seed, out / "faults_plant.json"
+        bus_config_from_args(args), rules, args.fault_seed, out / "faults_plant.json", "plant"
     )
     _log.info(
         f"hil plant: {bus_cfg.describe()}, profile {args.profile}, {args.mode}, "
@@ -68,7 +68,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
         scenario,
         codec,
         telemetry_every=args.telemetry_every,
-        faults=PlantFaults(plant_rules, args.fault_seed) if plant_rules else None,
+        faults=PlantFaults(plant_rules, node_seed(args.fault_seed, "plant-device")) if plant_rules else None,
     )
     for r in rules:
         _log.info(f"hil plant: fault injected: {r.describe()}")

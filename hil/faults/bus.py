@@ -25,7 +25,7 @@ from typing import Any
 import can
 
 from hil.bus.config import BusConfig
-from hil.faults.spec import FaultRule, parse_faults, rules_to_spec
+from hil.faults.spec import FaultRule, node_seed, parse_faults, rules_to_spec
 
 
 class FaultInjectionBus(can.BusABC):
@@ -204,9 +204,11 @@ def _copy(msg: can.Message, data: bytes | None = None) -> can.Message:
 
 
 def with_faults(
-    cfg: BusConfig, rules: list[FaultRule], seed: int, report: Path | None
+    cfg: BusConfig, rules: list[FaultRule], seed: int, report: Path | None, node: str
 ) -> BusConfig:
-    """The same bus behind the fault injection interface, if any bus rule applies."""
+    """The same bus behind the fault injection interface, if any bus rule applies; its random
+    choices seeded by ``node_seed(seed, node)`` (``node``: ``"plant"`` or ``"controller"``), so
+    that two processes given one seed do not draw the same numbers."""
     bus_rules = [r for r in rules if r.is_bus]
     if not bus_rules:
         return cfg
@@ -214,7 +216,7 @@ def with_faults(
         **cfg.kwargs,
         "inner_interface": cfg.interface,
         "faults": rules_to_spec(bus_rules),
-        "seed": seed,
+        "seed": node_seed(seed, f"{node}-bus"),
     }
     if report is not None:
         kwargs["report"] = str(report)

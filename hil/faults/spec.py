@@ -30,8 +30,13 @@ or ``rx`` for frames the node receives, ``node`` ``plant`` or ``controller``: wh
 gets the rule (default: the node that sends the ID, from the ``senders`` given to
 :func:`parse_faults`, which ``hil plant``/``hil controller`` build from their device profile with
 :func:`senders_for`; without them the table :data:`DEFAULT_SENDERS` of the built-in profiles;
-an ID nobody sends: the controller). Random choices use one seeded generator (``--fault-seed``),
-so a campaign is reproducible.
+an ID nobody sends: the controller). Random choices are reproducible from ``--fault-seed``: each
+node draws from its own generator, seeded by :func:`node_seed` (the seed and the node's name), so
+that the plant's and the controller's choices are independent. (Until 2026-12-21 both processes
+seeded theirs with the seed itself and drew the same numbers: with ``drop:p=0.1`` on positions and
+commands, a position the plant dropped made the controller, one draw behind from then on, drop
+its next command, so losses came in pairs and cascaded through the E2E checks into watchdog trips
+that independent 10 % losses almost never cause.)
 
 Frames by role: a spec may name the frames of a logical group instead of a number,
 ``id={position}``, ``{command}``, ``{telemetry}`` or ``{status}``; :func:`expand_roles` turns
@@ -43,6 +48,7 @@ such a rule into one rule per CAN ID of that group in a profile (:func:`role_ids
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -286,3 +292,12 @@ def rules_to_spec(rules: list[FaultRule]) -> str:
         kv += [f"{k}={v!r}" for k, v in r.params.items()]
         out.append(f"{r.kind}:{','.join(kv)}")
     return ";".join(out)
+
+
+def node_seed(seed: int, node: str) -> int:
+    """The seed of ``node``'s own random choices (a 63-bit integer) from the campaign's seed:
+    SHA-256 of ``"<seed>/<node>"``, its first 8 bytes little-endian, the top bit cleared.
+    Deterministic across processes and Python versions (unlike ``hash``); different nodes,
+    different streams."""
+    digest = hashlib.sha256(f"{seed}/{node}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
