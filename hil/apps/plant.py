@@ -68,7 +68,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
         scenario,
         codec,
         telemetry_every=args.telemetry_every,
-        faults=PlantFaults(plant_rules, node_seed(args.fault_seed, "plant-device")) if plant_rules else None,
+        faults=PlantFaults(plant_rules, node_seed(args.fault_seed, "plant-device"))
+        if plant_rules
+        else None,
     )
     for r in rules:
         _log.info(f"hil plant: fault injected: {r.describe()}")
