@@ -107,18 +107,15 @@ def echo(variant: str, channel: str) -> None:
     rlist = [sock.fileno()]
     addr = _sockaddr_un(bus._peers[0])
     try:
+        while variant == "bus":  # as the floor and the nodes receive: the bus waits itself
+            got = bus.recv_frame(10.0)
+            if got is None or len(got[1]) != 8:
+                return
+            bus.send_frame(0x201, got[1])
         while select.select(rlist, [], [], 10.0)[0]:
             if variant == "compiled":
                 if _echo_once(rlist[0], buf, addr, len(addr), ts) == STOP_SIZE:
                     return
-                continue
-            if variant == "bus":
-                got = bus.recv_frame(0.0)
-                if got is None:
-                    continue
-                if len(got[1]) != 8:
-                    return
-                bus.send_frame(0x201, got[1])
                 continue
             try:
                 raw, _ = sock.recvfrom(128, MSG_DONTWAIT)
