@@ -15,8 +15,9 @@ frame is answered by the call alone, the node's bookkeeping of it (counters, ``k
 deferred until the command is sent (``after_send``). Any other frame, a timeout or a result
 other than ANSWERED disarms it, before the general path runs; the general path arms it again
 after a frame that changed nothing the call checks (the valve's telemetry without a FAULT, a
-frame of no interest to the controller) while the node stays ACTIVE. ``tests/test_controller_node.py``
-checks frames and state equal to the general path's, sample for sample.
+frame of no interest to the controller) while the node stays ACTIVE.
+``tests/test_controller_node.py`` checks frames and state equal to the general path's, sample
+for sample.
 
 Why: on this project's 2-vCPU VM a process that slept between samples runs its first
 microseconds of Python 5-10x slower than hot (cold caches), so the controller's frame-in ->
