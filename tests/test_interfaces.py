@@ -554,6 +554,99 @@ def test_hil_local_send_never_blocks_on_a_peer_that_does_not_read(
     assert a.stats()["dropped_full"] == dropped + 1
 
 
+def _as_frame(got: tuple[int, bytes, bool, float] | can.Message | None) -> tuple[Any, ...] | None:
+    """What ``recv_frame`` returns, from either API: a classic data frame as its tuple, the rare
+    kinds as (id, extended, remote, error, fd, dlc, data, stamp)."""
+    if got is None or isinstance(got, tuple):
+        return got
+    if got.is_remote_frame or got.is_error_frame or got.is_fd:
+        return (got.arbitration_id, got.is_extended_id, got.is_remote_frame, got.is_error_frame,
+                got.is_fd, got.dlc, bytes(got.data), got.timestamp)  # fmt: skip
+    return (got.arbitration_id, bytes(got.data), got.is_extended_id, got.timestamp)
+
+
+@pytest.mark.parametrize("timeout_s", [RX_TIMEOUT_S, 0.0], ids=["after-a-wait", "poll"])
+def test_hil_local_recv_frame_agrees_with_recv_on_every_datagram(
+    local: Callable[..., LocalBus], timeout_s: float
+) -> None:
+    """``recv_frame`` has a short path for a classic frame from a known node after a wait (the
+    loop's case) and the general one; both give what ``recv`` gives, and count the same."""
+    src, via_msg, via_frame = local(fd=True), local(fd=True), local(fd=True)
+    t = time.time()
+    delivered = [7, 2]  # frames of each batch that reach the caller
+    batches: list[list[tuple[str, Any]]] = [
+        [  # from a node of the channel: the short path after a wait
+            ("frame", (0x10, b"", False)),
+            ("frame", (0x7FF, bytes(range(8)), False)),
+            ("frame", (0x1FFFFFFF, b"\x01\x02\x03", True)),
+            ("frame", (0x0, b"\xaa" * 5, True)),
+            ("msg", frame(0x123, is_remote_frame=True, dlc=4)),
+            ("msg", frame(0x124, bytes(12), is_fd=True)),
+            ("frame", (0x7FE, b"\x05", False)),
+        ],
+        [  # from a socket that is no node (unknown sender), malformed ones among them
+            ("raw", HEADER.pack(1, 0, 2, 0x10, t) + b"\xbe\xef"),
+            ("raw", HEADER.pack(1, 0, 3, 0x10, t) + b"\x00"),  # DLC says 3, 1 byte follows
+            ("raw", HEADER.pack(1, 0, 1, 0x800, t) + b"\x00"),  # 11-bit id out of range
+            ("raw", HEADER.pack(1, 0x01, 1, 0x20000000, t) + b"\x00"),  # 29-bit id too
+            ("raw", HEADER.pack(2, 0, 1, 0x10, t) + b"\x00"),  # unknown version
+            ("raw", HEADER.pack(1, 0x01, 8, 0x1ABCDEF, t) + bytes(8)),
+            ("raw", b"\x01\x00"),  # shorter than the header
+            ("raw", HEADER.pack(1, 0x80, 0, 1, t)),  # a control datagram (a join): no frame
+        ],
+    ]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as raw_sock:
+        for batch, n in zip(batches, delivered, strict=True):
+            for kind, item in batch:
+                if kind == "frame":
+                    src.send_frame(*item)
+                elif kind == "msg":
+                    src.send(item)
+                else:
+                    for bus in (via_msg, via_frame):
+                        raw_sock.sendto(item, socket.MSG_DONTWAIT, bus.path)
+            want = [_as_frame(via_msg.recv(timeout_s)) for _ in range(n)]
+            got = [_as_frame(via_frame.recv_frame(timeout_s)) for _ in range(n)]
+            assert None not in want and got == want
+            assert via_msg.recv(min(timeout_s, QUIET_S)) is None
+            assert via_frame.recv_frame(min(timeout_s, QUIET_S)) is None
+    counts = {k: v for k, v in via_frame.stats().items() if k != "path"}
+    assert counts == {k: v for k, v in via_msg.stats().items() if k != "path"}
+    assert counts["dropped_malformed"] == 5 and counts["frames_received"] == sum(delivered)
+
+
+def test_hil_local_recv_frame_applies_the_filters_after_a_wait(
+    local: Callable[..., LocalBus],
+) -> None:
+    src = local()
+    rx = local(can_filters=[{"can_id": 0x10, "can_mask": 0x7FF, "extended": False}])
+    for arb, ext in ((0x11, False), (0x10, True), (0x10, False), (0x12, False)):
+        src.send_frame(arb, b"\x01", ext)
+    got = rx.recv_frame(RX_TIMEOUT_S)  # the two before it are read and passed over
+    assert got is not None and got[:3] == (0x10, b"\x01", False)
+    assert rx.recv_frame(QUIET_S) is None
+    assert rx.stats()["frames_received"] == 1
+
+
+def test_hil_local_late_joiner_hears_the_frame_api_at_once(local: Callable[..., LocalBus]) -> None:
+    """A sender learns of a new node after sending (the join token is read off the frame's
+    path): the frame it was sending still reaches the newcomer."""
+    a, b = local(), local()
+    a.send_frame(0x500, b"\x01")
+    assert b.recv_frame(RX_TIMEOUT_S)[:2] == (0x500, b"\x01")  # type: ignore[index]
+    c = local()
+    a.send_frame(0x501, b"\x02")  # a has not listed the directory since c joined
+    for bus in (c, b):
+        assert bus.recv_frame(RX_TIMEOUT_S)[:2] == (0x501, b"\x02")  # type: ignore[index]
+    a.send_frame(0x502, b"\x03")  # and not twice
+    for bus in (c, b):
+        assert bus.recv_frame(RX_TIMEOUT_S)[:2] == (0x502, b"\x03")  # type: ignore[index]
+        assert bus.recv_frame(QUIET_S) is None
+    c.send_frame(0x503, b"\x04")
+    for bus in (a, b):
+        assert bus.recv_frame(RX_TIMEOUT_S)[:2] == (0x503, b"\x04")  # type: ignore[index]
+
+
 def test_hil_local_frames_both_ways_with_another_process(channel: str) -> None:
     bus = LocalBus(channel)
     child = start_child({"interface": "hil_local", "channel": channel}, "echo")

@@ -34,10 +34,12 @@ Semantics:
   removed by the next bus that starts (:func:`sweep_stale_channels`).
 * Peers: the directory is listed at start (after binding); the newcomer then writes a new
   random token into the channel's 8-byte shared file ``.joins`` and sends an empty "join"
-  datagram to everybody. ``send`` compares the token with the one it saw last (a memory read)
-  and lists the directory again when it changed, so a node that joins late hears every frame
-  sent after it joined; any unknown sender seen by ``recv`` is added too, and every 64th send
-  looks at the directory's mtime at most every ``rescan_interval_s`` (a safety net).
+  datagram to everybody. Once a frame is out, ``send`` compares the token with the one it saw
+  last (a memory read) and, when it changed, lists the directory again and sends the same frame
+  to the newcomers, so a node that joins late hears every frame sent after it joined; any
+  unknown sender seen by ``recv`` is added too, and every 64th send looks at the directory's
+  mtime at most every ``rescan_interval_s`` (a safety net). The check comes after the send, not
+  before it, because the token's page, read after a sleep, costs ~4 us that the frame would wait.
 * ``recv`` waits in ``select`` (microsecond timeout resolution, unlike ``poll`` and socket
   timeouts, which round up to whole milliseconds) and never spins; ``recv(0)`` only reads.
   Receive filters are matched on the datagram's header before a ``can.Message`` is built
@@ -69,7 +71,10 @@ costs 5-10x more (measured in the echo of a ping-pong: ``struct.unpack_from`` 5.
 building the ``can.Message`` 9 us vs 1.1), which is why the floor round trip over this bus is
 ~30-45 us above bare AF_UNIX sockets (p50 89-92 us against 44-62 us to the answer's receive
 stamp, 131-132 against 74-103 until the sender had read it, benchmarks/bench_bus.py on
-2026-12-15; udp_multicast 182-183 / 273-281 us) although the hot overhead is a few microseconds per frame. The two
+2026-12-15; udp_multicast 182-183 / 273-281 us) although the hot overhead is a few microseconds
+per frame. So ``recv_frame`` and ``send_frame`` (the nodes' and the floor's frame API) keep the
+path from wake-up to frame, and from frame to ``sendto``, as short as Python allows: one
+function each, no ``Message``, the bookkeeping after the frame is out. The two
 ends of a ping-pong run one after the other on one vCPU (pinning them to two CPUs is slower
 here: cross-CPU wake-ups cost more), so every microsecond of either side is on the path.
 """
@@ -143,6 +148,17 @@ def _flag_table() -> tuple[tuple[bool, bool, bool, bool, bool, bool, int] | None
 
 
 _FLAGS = _flag_table()
+
+# recv_frame's common case, keyed by a datagram's first 4 bytes (version, flags, dlc, pad): a
+# classic data frame's (datagram size, largest id, extended); the id and stamp follow at byte 4
+_CLASSIC: dict[bytes, tuple[int, int, bool]] = {
+    bytes((VERSION, fl, dlc, 0)): (HEADER_SIZE + dlc, 0x1FFFFFFF if fl else 0x7FF, bool(fl))
+    for fl in (0, F_EXTENDED)
+    for dlc in range(9)
+}
+_ARB_TS = struct.Struct("<Id")
+_select = select.select
+_NONE: list[int] = []
 
 FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
 DEFAULT_CHANNEL = "default"
@@ -394,6 +410,8 @@ class LocalBus(BusABC):
         self._joins: mmap.mmap | bytes = b""  # b"": no token (b""[:8] never changes)
         self._joins_seen: bytes = b""
         self._closed: bool = False
+        # recv_frame's common case applies: sender stamps (no ancillary data), not shut down
+        self._lean_rx: bool = not self._anc_size
         self.channel_info = f"hil_local channel {name!r} ({self.directory})" + (
             f", nominal {self.bitrate} bit/s" if self.bitrate else ""
         )
@@ -438,9 +456,10 @@ class LocalBus(BusABC):
     def _open_joins(self) -> mmap.mmap | None:
         """The channel's join token, shared memory of 8 bytes (``.joins``); None if unusable.
 
-        A node writes a new random token once it is bound; ``send`` compares the token with the
-        one it saw at its last listing (~0.15 us) and lists the directory when it changed, so a
-        node that joins late hears every frame sent after it joined.
+        A node writes a new random token once it is bound; after each send the sender compares
+        the token with the one it saw at its last listing (~0.15 us hot, ~4 us after a sleep)
+        and lists the directory when it changed (:meth:`_after_send`), so a node that joins late
+        hears every frame sent after it joined.
         """
         path = self.directory / JOINS_FILE
         flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
@@ -484,6 +503,7 @@ class LocalBus(BusABC):
         if self._closed:
             return
         self._closed = True
+        self._lean_rx = False
         super().shutdown()
         self._close_socket()
 
@@ -509,15 +529,6 @@ class LocalBus(BusABC):
                 self._forget(gone)
             self._peer_set = found
             self._peers = sorted(found)
-
-    def _maybe_rescan(self) -> None:
-        self._next_scan = time.monotonic() + self.rescan_interval_s
-        try:
-            mtime = os.stat(self.directory).st_mtime_ns
-        except OSError:
-            return
-        if mtime != self._dir_mtime_ns:
-            self._rescan()
 
     def _add_peer(self, addr: str) -> None:
         head, _, tail = addr.rpartition("/")
@@ -558,10 +569,6 @@ class LocalBus(BusABC):
         """
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
-        if self._joins[:8] != self._joins_seen:
-            self._rescan()  # a node joined
-        elif not self.frames_sent & 63 and time.monotonic() >= self._next_scan:
-            self._maybe_rescan()  # safety net: the directory's mtime
         if msg.is_remote_frame or msg.is_fd or msg.is_error_frame:
             datagram = self._pack_special(msg)
         else:  # the common classic data frame: few attribute reads, one struct.pack
@@ -598,8 +605,37 @@ class LocalBus(BusABC):
             except BlockingIOError:
                 full = [*full, self.path] if full else [self.path]
         self.frames_sent += 1
+        self._after_send(datagram)
         if full:
             self._full(datagram, full, timeout)
+
+    def _after_send(self, datagram: bytes) -> None:
+        """Once a frame is out: has a node joined? Then list the directory and send the frame
+        to the newcomers too, so a node that joined before this frame hears it.
+
+        After the send, not before it: read after a sleep, the join token's page costs ~4 us
+        (against ~0.15 us hot), and before the send it delayed every frame by that much."""
+        if self._joins[:8] != self._joins_seen:
+            pass  # a node joined
+        elif self.frames_sent & 63 or time.monotonic() < self._next_scan:
+            return
+        else:  # safety net behind the token: the directory's mtime, every 64th frame at most
+            self._next_scan = time.monotonic() + self.rescan_interval_s
+            try:
+                if os.stat(self.directory).st_mtime_ns == self._dir_mtime_ns:
+                    return
+            except OSError:
+                return
+        before = frozenset(self._peer_set)
+        self._rescan()
+        for peer in self._peers:
+            if peer not in before:
+                try:
+                    self._sendto(datagram, MSG_DONTWAIT, peer)
+                except BlockingIOError:
+                    self.dropped_full += 1
+                except OSError as exc:
+                    self._peer_failed(peer, exc)
 
     def _pack_special(self, msg: Message) -> bytes:
         """The datagram of a remote, error or CAN FD frame (checked)."""
@@ -828,10 +864,6 @@ class LocalBus(BusABC):
         errors as :meth:`send`."""
         if self._closed:
             raise can.CanOperationError("hil_local bus is shut down")
-        if self._joins[:8] != self._joins_seen:
-            self._rescan()
-        elif not self.frames_sent & 63 and time.monotonic() >= self._next_scan:
-            self._maybe_rescan()
         if is_extended_id:
             if not 0 <= arbitration_id <= 0x1FFFFFFF:
                 raise can.CanOperationError(
@@ -847,42 +879,103 @@ class LocalBus(BusABC):
         if len(data) > 8:
             raise can.CanOperationError(f"classic CAN frame with {len(data)} bytes (max 8)")
         datagram = HEADER.pack(VERSION, flags, len(data), arbitration_id, time.time()) + data
-        self._send_datagram(datagram, None)
+        if self.receive_own_messages:
+            self._send_datagram(datagram, None)
+            return
+        sendto = self._sendto  # _send_datagram's loop inline: after a sleep a call costs us
+        full: list[str] | None = None
+        for peer in self._peers:
+            try:
+                sendto(datagram, MSG_DONTWAIT, peer)
+            except BlockingIOError:
+                full = [*full, peer] if full else [peer]
+            except OSError as exc:
+                self._peer_failed(peer, exc)
+        self.frames_sent += 1
+        self._after_send(datagram)
+        if full:
+            self._full(datagram, full, None)
 
     def recv_frame(self, timeout: float | None) -> tuple[int, bytes, bool, float] | Message | None:
         """The next frame without building a ``Message`` for the common case: a classic data
         frame comes as (arbitration_id, data, is_extended_id, timestamp); a remote, error or FD
-        frame as a ``Message``; None on timeout. Filters apply as in :meth:`recv`."""
-        while True:
-            got = self._next_datagram(timeout)
-            if got is None:
+        frame as a ``Message``; None on timeout. Filters apply as in :meth:`recv`.
+
+        The common case (a wait, then a classic data frame from a known peer) runs as few
+        Python steps after the wake-up as it can: after a 0.8 ms sleep on the 2-vCPU reference
+        VM the general path below took p50 ~43 us to return a frame that was already waiting,
+        this one ~28, the bare ``select`` + ``recvfrom`` ~22 (2026-12-21)."""
+        if self._lean_rx and timeout is not None and timeout > 0:
+            start = time.monotonic()  # before the wait: off the path from wake-up to frame
+            if not _select(self._rlist, _NONE, _NONE, timeout)[0]:
                 return None
-            raw, anc, addr, timeout = got
-            size = len(raw)
-            if HEADER_SIZE <= size <= HEADER_SIZE + 8 and not anc:
-                version, fl, dlc, arb, ts = HEADER.unpack_from(raw)
-                if (
-                    version == VERSION
-                    and fl <= F_EXTENDED
-                    and size - HEADER_SIZE == dlc
-                    and arb <= (0x1FFFFFFF if fl else 0x7FF)
-                ):
-                    ext = fl == F_EXTENDED
+            try:
+                raw, addr = self._recvfrom(MAX_DATAGRAM + 1, MSG_DONTWAIT)
+            except BlockingIOError:
+                raw = b""  # woken for nothing: the general path waits on
+            except OSError as exc:
+                raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
+            kind = _CLASSIC.get(raw[:4])  # (datagram size, largest id, extended) or None
+            if kind is not None and len(raw) == kind[0] and addr in self._peer_set:
+                arb, ts = _ARB_TS.unpack_from(raw, 4)
+                if arb <= kind[1]:
                     filters = self._fast_filters
-                    if filters is not None:
-                        for can_id, mask, kind in filters:
-                            if (can_id ^ arb) & mask == 0 and (not kind or kind == 1 + ext):
-                                break
-                        else:
-                            continue
-                    self.frames_received += 1
-                    return arb, raw[HEADER_SIZE:], ext, ts
-            msg = self._decode(raw, anc, addr)  # the rare kinds, the kernel stamps, the malformed
-            if msg is not None:
+                    if filters is None:
+                        self.frames_received += 1
+                        return arb, raw[HEADER_SIZE:], kind[2], ts
+                    ext = kind[2]
+                    for can_id, mask, fkind in filters:
+                        if (can_id ^ arb) & mask == 0 and (not fkind or fkind == 1 + ext):
+                            self.frames_received += 1
+                            return arb, raw[HEADER_SIZE:], ext, ts
+                    raw = b""  # filtered out
+            if raw:  # anything else (a new peer, the rare kinds, the malformed): in full
+                if addr not in self._peer_set and addr and isinstance(addr, str):
+                    self._add_peer(addr)
+                frame = self._frame_of(raw, None, addr)
+                if frame is not None:
+                    return frame
+            timeout = max(timeout - (time.monotonic() - start), 0.0)
+        while True:
+            dgram = self._next_datagram(timeout)
+            if dgram is None:
+                return None
+            raw, anc, addr, timeout = dgram
+            frame = self._frame_of(raw, anc, addr)
+            if frame is not None:
+                return frame
+
+    def _frame_of(
+        self, raw: bytes, anc: list[Any] | None, addr: Any
+    ) -> tuple[int, bytes, bool, float] | Message | None:
+        """What :meth:`recv_frame` returns for one datagram; None: nothing for the caller (a
+        control datagram, a malformed one (counted), one the filters reject)."""
+        size = len(raw)
+        if HEADER_SIZE <= size <= HEADER_SIZE + 8 and not anc:
+            version, fl, dlc, arb, ts = HEADER.unpack_from(raw)
+            if (
+                version == VERSION
+                and fl <= F_EXTENDED
+                and size - HEADER_SIZE == dlc
+                and arb <= (0x1FFFFFFF if fl else 0x7FF)
+            ):
+                ext = fl == F_EXTENDED
+                filters = self._fast_filters
+                if filters is not None:
+                    for can_id, mask, kind in filters:
+                        if (can_id ^ arb) & mask == 0 and (not kind or kind == 1 + ext):
+                            break
+                    else:
+                        return None
                 self.frames_received += 1
-                if not (msg.is_remote_frame or msg.is_error_frame or msg.is_fd):
-                    return msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.timestamp
-                return msg
+                return arb, raw[HEADER_SIZE:], ext, ts
+        msg = self._decode(raw, anc, addr)  # the rare kinds, the kernel stamps, the malformed
+        if msg is None:
+            return None
+        self.frames_received += 1
+        if not (msg.is_remote_frame or msg.is_error_frame or msg.is_fd):
+            return msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.timestamp
+        return msg
 
     def _decode(self, raw: bytes, anc: list[Any] | None, addr: Any) -> Message | None:
         """The message in a datagram; None (counted) for a control, malformed or filtered one."""

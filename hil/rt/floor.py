@@ -90,10 +90,13 @@ _RAW = struct.Struct("<QQ")  # a raw transport's datagram: sequence number, send
 class Transport(Protocol):
     """One end of the ping-pong: 8-byte payloads carrying a sequence number."""
 
-    #: the receive stamp (CLOCK_MONOTONIC ns) of the frame the last ``recv`` returned: the
-    #: moment the frame was on the bus, as the loop's emulator stamps a command (for hil_local
-    #: the sender's stamp in the datagram header, for SocketCAN and udp_multicast the kernel's)
-    stamp_ns: int
+    @property
+    def stamp_ns(self) -> int:
+        """The receive stamp (CLOCK_MONOTONIC ns) of the frame the last ``recv`` returned: the
+        moment the frame was on the bus, as the loop's emulator stamps a command (for hil_local
+        the sender's stamp in the datagram header, for SocketCAN and udp_multicast the
+        kernel's)."""
+        ...
 
     def send(self, seq: int) -> None: ...
 
@@ -125,7 +128,12 @@ class CanTransport:
         self._send_frame = getattr(bus, "send_frame", None)
         recv_frame = getattr(bus, "recv_frame", None)
         self._recv = recv_frame if recv_frame is not None else bus.recv
-        self.stamp_ns = 0
+        self._stamp_s = 0.0
+
+    @property
+    def stamp_ns(self) -> int:
+        """Converted when asked (the sender asks; the echo, answering at once, never does)."""
+        return stamp_to_monotonic_ns(self._stamp_s, _EPOCH_OFFSET_NS)
 
     def send(self, seq: int) -> None:
         if self._send_frame is not None:
@@ -158,7 +166,7 @@ class CanTransport:
             else:
                 arb, data, ts = got.arbitration_id, got.data, got.timestamp
             if arb == self.rx_id and len(data) == 8:
-                self.stamp_ns = stamp_to_monotonic_ns(ts, _EPOCH_OFFSET_NS)
+                self._stamp_s = ts
                 return int.from_bytes(data, "little")
             # anything else (an interface echoing our own frames back): ignore, wait on
 
