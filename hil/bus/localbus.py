@@ -901,17 +901,20 @@ class LocalBus(BusABC):
         frame comes as (arbitration_id, data, is_extended_id, timestamp); a remote, error or FD
         frame as a ``Message``; None on timeout. Filters apply as in :meth:`recv`.
 
-        The common case (a wait, then a classic data frame from a known peer) runs as few
-        Python steps after the wake-up as it can: after a 0.8 ms sleep on the 2-vCPU reference
-        VM the general path below took p50 ~43 us to return a frame that was already waiting,
-        this one ~28, the bare ``select`` + ``recvfrom`` ~22 (2026-12-21)."""
-        if self._lean_rx and timeout is not None and timeout > 0:
+        The common case (a wait or a poll, then a classic data frame from a known peer) runs as
+        few Python steps after the wake-up as it can. After a 0.8 ms sleep on the 2-vCPU
+        reference VM (one variant per process, 3000 calls, 2026-12-21) returning a frame that
+        was already waiting took p50 35.7-36.8 us through the general path below, 32.1-32.2
+        through this one, 24-25 with bare ``select`` + ``recvfrom`` calls."""
+        if self._lean_rx and timeout is not None and timeout >= 0:
             start = time.monotonic()  # before the wait: off the path from wake-up to frame
-            if not _select(self._rlist, _NONE, _NONE, timeout)[0]:
+            if timeout and not _select(self._rlist, _NONE, _NONE, timeout)[0]:
                 return None
             try:
                 raw, addr = self._recvfrom(MAX_DATAGRAM + 1, MSG_DONTWAIT)
             except BlockingIOError:
+                if not timeout:
+                    return None  # a poll of an empty queue
                 raw = b""  # woken for nothing: the general path waits on
             except OSError as exc:
                 raise can.CanOperationError(f"hil_local receive failed: {exc}") from exc
