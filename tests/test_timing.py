@@ -388,6 +388,70 @@ def test_a_late_controller_is_still_missed_and_trips_the_watchdog_under_slip() -
     assert emu.counters.get("watchdog_trips") == 1
 
 
+def _grid(n: int = 100, slip_at: int | None = None, slip_ns: int = 0) -> dict[str, np.ndarray]:
+    """An emulator's record: deadlines on a 1 ms grid (moved by ``slip_ns`` from ``slip_at``),
+    each position sent 50 us after its deadline."""
+    deadline = 5_000_000 + np.arange(n, dtype=np.int64) * PERIOD
+    if slip_at is not None:
+        deadline[slip_at:] += slip_ns
+    return {"sensor_tx_ns": deadline + 50_000, "deadline_ns": deadline}
+
+
+def test_a_position_timeout_in_the_emulators_own_stall_is_put_down_to_the_emulator() -> None:
+    from hil.analysis.timing import trip_causes
+
+    fault = "FAULT: no valid position for 20 ms"
+    stalled = _grid(slip_at=50, slip_ns=21_000_000)  # the emulator slept 21 ms after sample 49
+    t_fault = int(stalled["sensor_tx_ns"][49]) + 20_100_000  # before sample 50 went out
+    other = [t_fault - 5_000_000, 0.065, "re-armed after 20 good positions"]
+    r = trip_causes(
+        stalled, {"events": []}, {"events": [other, [t_fault, 0.07, fault]]}, Scenario()
+    )
+    (p,) = r["controller_position_timeouts"]
+    assert p["cause"] == "emulator stall" and p["last_position_sample"] == 49
+    assert p["emulator_slip_ms"] == pytest.approx(21.0) and p["emulator_skipped_samples"] == 0
+    assert r["caused_by_emulator_stall"] == 1 and r["valve_watchdog"] == []
+    # the same fault while the emulator sent on its grid: lost, rejected or read late
+    on_grid = _grid()
+    t_fault = int(on_grid["sensor_tx_ns"][49]) + 20_100_000
+    r = trip_causes(on_grid, {"events": []}, {"events": [[t_fault, 0.07, fault]]}, Scenario())
+    (p,) = r["controller_position_timeouts"]
+    assert p["cause"] == "bus or controller" and p["emulator_slip_ms"] == 0.0
+    assert r["caused_by_emulator_stall"] == 0
+    # a stall long before the fault is not its cause
+    early = _grid(slip_at=10, slip_ns=21_000_000)
+    t_fault = int(early["sensor_tx_ns"][49]) + 20_100_000
+    r = trip_causes(early, {"events": []}, {"events": [[t_fault, 0.09, fault]]}, Scenario())
+    assert r["controller_position_timeouts"][0]["cause"] == "bus or controller"
+
+
+def test_valve_watchdog_trips_say_whether_the_emulator_was_late_in_their_window() -> None:
+    from hil.analysis.timing import timing_section, trip_causes
+
+    # a strict wall clock: the emulator's own 15 ms stall skips samples and trips the watchdog
+    emu, link, _ = _stalled_run("skip", 15_000_000)
+    r = timing_section(emu.arrays(), link.node.arrays(), emu.result(), emu.scenario)
+    (v,) = r["watchdog_trips"]["valve_watchdog"]
+    assert v["cause"] == "with an emulator stall" and v["emulator_skipped_samples"] >= 10
+    assert r["watchdog_trips"]["with_emulator_stall"] == 1
+    # a late controller under slip: the emulator was on time, the trip is the controller's
+    clock = FakeClock(t_ns=5_000_000)
+    sc = Scenario(duration_s=0.1)
+    link = FakeLink(clock, sc.period_s, lambda k: 15_000_000 if 40 <= k < 60 else 200_000)
+    emu = PlantEmulator(sc, Codec(load_profile("default")))
+    run_plant(
+        emu, link.send, link.recv, PlantRunSettings(mode="realtime", start_delay_s=0.0), clock=clock
+    )
+    r2 = trip_causes(emu.arrays(), emu.result(), {}, sc)
+    (v,) = r2["valve_watchdog"]
+    assert v["cause"] == "controller or bus" and v["emulator_slip_ms"] == 0.0
+    assert r2["with_emulator_stall"] == 0
+    # and the slipped stall trips nothing
+    emu, link, _ = _stalled_run("slip", 15_000_000)
+    r3 = trip_causes(emu.arrays(), emu.result(), link.node.result(), emu.scenario)
+    assert r3["valve_watchdog"] == [] and r3["controller_position_timeouts"] == []
+
+
 def test_statistics_mask_samples_without_an_answer_and_report_min() -> None:
     """Samples that were never answered have no round trip: their 0 stamps must not enter the
     means (they once made controller_to_plant_us.mean about -14 000 000 us)."""
@@ -415,6 +479,13 @@ def test_host_warning_only_when_the_rate_was_not_held() -> None:
     slipped = {**ok, "slips": {"count": 40, "total_ms": 250.0, "max_ms": 30.0}}
     assert "slipped 250.0 ms in 40 stalls" in host_warning("OFDESC", slipped, "realtime")
     assert host_warning("OFDESC", missed, "lockstep") == ""
+    # a trip that came with the emulator's own stall, however few samples were missed
+    tripped = {**ok, "watchdog_trips": {"caused_by_emulator_stall": 1, "with_emulator_stall": 0}}
+    assert "1 watchdog trip(s) came with a stall of the emulator" in host_warning(
+        "SMC", tripped, "realtime"
+    )
+    calm = {**ok, "watchdog_trips": {"caused_by_emulator_stall": 0, "with_emulator_stall": 0}}
+    assert host_warning("SMC", calm, "realtime") == ""
 
 
 def test_bookkeeping_is_bounded_per_call_and_loses_nothing() -> None:

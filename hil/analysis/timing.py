@@ -114,6 +114,105 @@ def timing_section(
         "plant_handling_us": stats_us(
             plant["plant_handling_ns"] if "plant_handling_ns" in plant else np.full(1, np.nan)
         ),
+        "watchdog_trips": trip_causes(plant, pres, cres or {}, scenario),
+    }
+
+
+#: a deadline this much later than the grid's next one is a slip (the grid is exact otherwise)
+_SLIP_TOLERANCE_NS = 1_000
+
+
+def slip_ns_per_sample(deadline_ns: np.ndarray, period_ns: float) -> np.ndarray:
+    """How far the emulator moved its wall-clock grid before each sample (0: on the grid).
+
+    The emulator's deadlines are ``start + k*T`` except where it slipped (it was late itself and
+    paused plant time): there the grid restarts later, by the slip. Samples without a deadline
+    (0) count as on the grid."""
+    d = _stamps(deadline_ns)
+    jump = np.zeros(len(d))
+    if len(d) > 1:
+        gap = np.diff(d) - period_ns
+        gap[~np.isfinite(gap) | (gap < _SLIP_TOLERANCE_NS)] = 0.0
+        jump[1:] = gap
+    return jump
+
+
+def trip_causes(
+    plant: dict[str, np.ndarray],
+    pres: dict[str, Any],
+    cres: dict[str, Any],
+    scenario: Scenario,
+) -> dict[str, Any]:
+    """Every watchdog trip of a run and whether the emulator's own lateness was in it.
+
+    The emulator's lateness shows as a slip (``--catch-up slip``, the default: the grid moved
+    and plant time paused) or as skipped samples (``skip``: never sent).
+
+    * The controller's position timeout (no valid position for ``position_timeout_s``) at wall
+      time t: *caused by an emulator stall* when the emulator slipped or skipped between the
+      last position it sent before t and the next one: it sent nothing because it was late
+      itself. Otherwise the positions went out on the grid and were lost, rejected or read
+      late: the bus's or the controller's doing.
+    * The valve's watchdog (no valid command for N samples) at sample k: *with an emulator
+      stall* when the emulator slipped or skipped within those N samples. Under slip the stall
+      itself adds no samples, but a stall that stopped both processes can leave the controller
+      behind when they resume; under skip the emulator's own stall trips it.
+
+    ``hil run`` prints a warning for any trip that came with an emulator stall: the figures of
+    that run are the host's, not the controller's."""
+    period_ns = 1e9 / scenario.rate_hz
+    tx = _stamps(plant["sensor_tx_ns"])
+    deadline = plant.get("deadline_ns")
+    slip = slip_ns_per_sample(deadline, period_ns) if deadline is not None else np.zeros(len(tx))
+    skipped = ~np.isfinite(tx)
+    sent = np.flatnonzero(~skipped)
+
+    def lateness(lo: int, hi: int) -> dict[str, Any]:
+        """The emulator's own lateness over samples lo..hi-1."""
+        return {
+            "emulator_slip_ms": float(slip[lo:hi].sum()) / 1e6,
+            "emulator_skipped_samples": int(np.count_nonzero(skipped[lo:hi])),
+        }
+
+    position: list[dict[str, Any]] = []
+    for event in cres.get("events", []):
+        t_ns, what = event[0], str(event[-1])
+        if not what.startswith("FAULT: no valid position"):
+            continue
+        i = int(np.searchsorted(tx[sent], t_ns))  # sent[i - 1] before the fault, sent[i] after
+        before = int(sent[i - 1]) if i > 0 else None
+        lo = before + 1 if before is not None else 0
+        hi = int(sent[i]) + 1 if i < sent.size else len(tx)
+        late = lateness(lo, hi)
+        stalled = late["emulator_slip_ms"] > 0 or late["emulator_skipped_samples"] > 0
+        position.append(
+            {
+                "t_s": float(event[1]),
+                "last_position_sample": before,
+                **late,
+                "cause": "emulator stall" if stalled else "bus or controller",
+            }
+        )
+    valve: list[dict[str, Any]] = []
+    for t_s, what in pres.get("events", []):
+        if not str(what).startswith("watchdog: no valid command for"):
+            continue
+        k = round(float(t_s) * scenario.rate_hz)
+        silent = int(str(what).split("for ", 1)[1].split(" ", 1)[0])
+        late = lateness(max(k - silent + 1, 0), k + 1)
+        stalled = late["emulator_slip_ms"] > 0 or late["emulator_skipped_samples"] > 0
+        valve.append(
+            {
+                "t_s": float(t_s),
+                **late,
+                "cause": "with an emulator stall" if stalled else "controller or bus",
+            }
+        )
+    return {
+        "controller_position_timeouts": position,
+        "valve_watchdog": valve,
+        "caused_by_emulator_stall": sum(p["cause"] == "emulator stall" for p in position),
+        "with_emulator_stall": sum(v["cause"] == "with an emulator stall" for v in valve),
     }
 
 
@@ -174,6 +273,16 @@ def host_warning(name: str, timing: dict[str, Any], mode: str) -> str:
     missed = timing["missed_samples"] / n
     slips = timing.get("slips") or {}
     slipped = (slips.get("total_ms", 0.0) * 1e-3 * timing["rate_hz"]) / n
+    trips = timing.get("watchdog_trips") or {}
+    stalled = int(trips.get("caused_by_emulator_stall", 0)) + int(
+        trips.get("with_emulator_stall", 0)
+    )
+    if stalled:
+        return (
+            f"hil run: WARNING {name}: {stalled} watchdog trip(s) came with a stall of the "
+            "emulator itself (timing.watchdog_trips in summary.json): the tracking figures of "
+            "this run reflect the host, not the controller"
+        )
     if max(missed, slipped) <= HOST_WARNING_FRACTION:
         return ""
     rt = timing.get("round_trip_us", {})
