@@ -74,7 +74,9 @@ stamp, 131-132 against 74-103 until the sender had read it, benchmarks/bench_bus
 2026-12-15; udp_multicast 182-183 / 273-281 us) although the hot overhead is a few microseconds
 per frame. So ``recv_frame`` and ``send_frame`` (the nodes' and the floor's frame API) keep the
 path from wake-up to frame, and from frame to ``sendto``, as short as Python allows: one
-function each, no ``Message``, the bookkeeping after the frame is out. The two
+function each, no ``Message``, the bookkeeping after the frame is out (since 2026-12-21: p50
+49-71 us against 40-55 us for bare AF_UNIX, three bench_bus.py runs; ~10 us off the median in
+an interleaved A/B against the code before). The two
 ends of a ping-pong run one after the other on one vCPU (pinning them to two CPUs is slower
 here: cross-CPU wake-ups cost more), so every microsecond of either side is on the path.
 """
