@@ -881,22 +881,7 @@ class LocalBus(BusABC):
         if len(data) > 8:
             raise can.CanOperationError(f"classic CAN frame with {len(data)} bytes (max 8)")
         datagram = HEADER.pack(VERSION, flags, len(data), arbitration_id, time.time()) + data
-        if self.receive_own_messages:
-            self._send_datagram(datagram, None)
-            return
-        sendto = self._sendto  # _send_datagram's loop inline: after a sleep a call costs us
-        full: list[str] | None = None
-        for peer in self._peers:
-            try:
-                sendto(datagram, MSG_DONTWAIT, peer)
-            except BlockingIOError:
-                full = [*full, peer] if full else [peer]
-            except OSError as exc:
-                self._peer_failed(peer, exc)
-        self.frames_sent += 1
-        self._after_send(datagram)
-        if full:
-            self._full(datagram, full, None)
+        self._send_datagram(datagram, None)
 
     def recv_frame(self, timeout: float | None) -> tuple[int, bytes, bool, float] | Message | None:
         """The next frame without building a ``Message`` for the common case: a classic data
